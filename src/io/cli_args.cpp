@@ -50,7 +50,7 @@ bool CliArgs::parse(int argc, const char* const* argv) {
       return false;
     }
     if (arg.size() < 3 || arg.compare(0, 2, "--") != 0) {
-      throw Error(program_ + ": unexpected argument '" + arg + "' (see --help)");
+      throw Error("unexpected argument '" + arg + "' (see --help)");
     }
     std::string name = arg.substr(2);
     std::string value;
@@ -63,18 +63,17 @@ bool CliArgs::parse(int argc, const char* const* argv) {
     }
     const auto it = specs_.find(name);
     if (it == specs_.end()) {
-      throw Error(program_ + ": unknown option --" + name + " (see --help)");
+      throw Error("unknown option --" + name + " (see --help)");
     }
     if (it->second.is_flag) {
-      if (inline_value) throw Error(program_ + ": switch --" + name + " takes no value");
+      if (inline_value) throw Error("switch --" + name + " takes no value");
       values_[name] = "1";
       continue;
     }
     if (!inline_value) {
       // A value may itself start with '-' (a negative number), but not with "--".
       if (i + 1 >= argc || std::string(argv[i + 1]).compare(0, 2, "--") == 0) {
-        throw Error(program_ + ": option --" + name + " needs a value (" + it->second.value_name +
-                    ")");
+        throw Error("option --" + name + " needs a value (" + it->second.value_name + ")");
       }
       value = argv[++i];
     }
@@ -82,8 +81,8 @@ bool CliArgs::parse(int argc, const char* const* argv) {
   }
   for (const auto& name : order_) {
     if (specs_.at(name).required && !values_.count(name)) {
-      throw Error(program_ + ": missing required option --" + name + " " +
-                  specs_.at(name).value_name + " (see --help)");
+      throw Error("missing required option --" + name + " " + specs_.at(name).value_name +
+                  " (see --help)");
     }
   }
   return true;
@@ -106,7 +105,7 @@ std::string CliArgs::get(const std::string& name) const {
   const auto it = values_.find(name);
   if (it != values_.end()) return it->second;
   if (s.default_value.empty()) {
-    throw Error(program_ + ": option --" + name + " was not given and has no default");
+    throw Error("option --" + name + " was not given and has no default");
   }
   return s.default_value;
 }
@@ -118,7 +117,7 @@ int CliArgs::getInt(const std::string& name) const {
   const long v = std::strtol(text.c_str(), &end, 10);
   if (text.empty() || *end != '\0' || errno == ERANGE || v < std::numeric_limits<int>::min() ||
       v > std::numeric_limits<int>::max()) {
-    throw Error(program_ + ": option --" + name + " expects an integer, got '" + text + "'");
+    throw Error("option --" + name + " expects an integer, got '" + text + "'");
   }
   return static_cast<int>(v);
 }
@@ -129,7 +128,7 @@ double CliArgs::getDouble(const std::string& name) const {
   char* end = nullptr;
   const double v = std::strtod(text.c_str(), &end);
   if (text.empty() || *end != '\0' || errno == ERANGE) {
-    throw Error(program_ + ": option --" + name + " expects a number, got '" + text + "'");
+    throw Error("option --" + name + " expects a number, got '" + text + "'");
   }
   return v;
 }
@@ -160,7 +159,9 @@ std::string CliArgs::usage() const {
     if (!s.default_value.empty()) os << " (default: " << s.default_value << ")";
     os << "\n";
   }
-  os << "  --help                       print this message\n";
+  std::string help = "  --help";
+  help.resize(28, ' ');
+  os << help << " print this message\n";
   return os.str();
 }
 

@@ -28,7 +28,8 @@ class CliArgs {
 
   // Parses argv (argv[0] is skipped). Accepts "--name value" and "--name=value". Returns false
   // when --help / -h was given (the usage has then been printed to stdout); throws
-  // semantic_flow::Error on an unknown flag, a missing value, a positional argument or a
+  // semantic_flow::Error (message without the program name, so a tool can print
+  // "tool: " + what()) on an unknown flag, a missing value, a positional argument or a
   // missing required option.
   bool parse(int argc, const char* const* argv);
 
