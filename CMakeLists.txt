@@ -119,9 +119,16 @@ function(sf_tool name)
   if(NOT EXISTS ${src})
     return()
   endif()
-  add_executable(${name} ${src})
-  sf_link_executable(${name} ${ARGN})
-  set_target_properties(${name} PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR}/bin)
+  # The eval stage's library is itself called sf_eval: such a tool gets the target <name>_tool
+  # (make sf_eval_tool) but keeps its binary name.
+  set(target ${name})
+  if(TARGET ${name})
+    set(target ${name}_tool)
+  endif()
+  add_executable(${target} ${src})
+  sf_link_executable(${target} ${ARGN})
+  set_target_properties(${target} PROPERTIES OUTPUT_NAME ${name}
+                        RUNTIME_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR}/bin)
 endfunction()
 
 sf_tool(sf_scenes synthetic)
