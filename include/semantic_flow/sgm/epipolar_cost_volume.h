@@ -1,0 +1,67 @@
+#pragma once
+// Matching costs along epipolar lines, for the generic SGM kernel (sgm_kernel.h).
+//
+// Each pixel p of image A searches image B along its own line: label k sits at
+//     position(p, k) = origin(p) + scale(p) * steps[k] * direction(p)
+// The per-object stage uses scale = 1 and steps = disparities in pixels; the background stage
+// uses scale = delta_p = |q - o'| and steps = omega_k / (1 - omega_k) (vz-ratio bins), so both
+// fill the same volume (epipolar_lines.h has the geometry).
+//
+// Cost = the network's matching score with the paper's cost aggregation (section 3.3: 4
+// iterations of a 5x5 window average, here over the label slices of the line search, restricted
+// to the search's own pixels so a car's costs do not bleed into the road), turned into SGM cost
+// units per pixel: cost_k = cost_per_logit * (max_j s_j - s_k), clamped. The network is trained
+// with a softmax over its dot products, so a difference of one in score is a factor e in match
+// probability; with the default 32 units per score unit, the paper's P1 = 32 lets a one-label
+// step happen when it gains a factor e, and P2 = 256 asks a factor e^8 for a jump.
+// Scores at sub-pixel positions are the bilinear interpolation of the four integer neighbours'
+// dot products (equal to the dot product with bilinearly interpolated features).
+#include <vector>
+
+#include <opencv2/core.hpp>
+
+#include "semantic_flow/geometry/epipolar_lines.h"
+#include "semantic_flow/matcher/feature_map.h"
+#include "semantic_flow/sgm/sgm_kernel.h"
+
+namespace semantic_flow {
+
+struct EpipolarSearch {
+  cv::Rect roi;              // the pixels of image A the search covers (image-A coordinates)
+  cv::Mat mask;              // CV_8U, roi size: pixels taking part
+  cv::Mat origin;            // CV_32FC2, roi size: q(p) in image-B coordinates
+  cv::Mat direction;         // CV_32FC2, roi size: unit search direction
+  cv::Mat scale;             // CV_32F, roi size; empty = 1 everywhere
+  std::vector<float> steps;  // label k -> scale(p) * steps[k] pixels along the line
+
+  int labels() const { return static_cast<int>(steps.size()); }
+  // Disparity in pixels of a (sub-pixel) label at roi pixel (x, y); labels between two steps
+  // interpolate linearly.
+  float disparity(int x, int y, float label) const;
+  // Image-B position of a (sub-pixel) label at roi pixel (x, y).
+  cv::Point2f position(int x, int y, float label) const;
+};
+
+// A search over the pixels of `mask_roi` (roi-sized CV_8U) of `roi` with the line geometry of
+// `field`; with `scale_by_delta` the per-pixel scale is delta_p (vz-ratio steps).
+EpipolarSearch makeEpipolarSearch(const EpipolarLineField& field, const cv::Rect& roi,
+                                  const cv::Mat& mask_roi, std::vector<float> steps,
+                                  bool scale_by_delta);
+
+struct EpipolarCostOptions {
+  int aggregation_iterations = 4;  // paper: 4
+  int aggregation_window = 5;      // paper: 5x5
+  float cost_per_score = 32.f;     // SGM cost units per unit of network score (see header)
+  int max_cost = 1023;             // clamp; the kernel needs paths * (max_cost + P2) <= 65535
+  // Labels whose position leaves image B get this cost (no evidence either way: the SGM
+  // smoothness decides, and the left-right check then rejects pixels that leave the view).
+  int out_of_view_cost = 256;
+};
+
+// Costs of `search` between features of image A and image B (full-image feature maps).
+// Throws Error when the search does not fit the feature maps or has no labels.
+CostVolume buildEpipolarCostVolume(const FeatureMap& features_a, const FeatureMap& features_b,
+                                   const EpipolarSearch& search,
+                                   const EpipolarCostOptions& options = EpipolarCostOptions());
+
+}  // namespace semantic_flow

@@ -1,0 +1,69 @@
+#pragma once
+// Flow of one rigidly moving object (paper section 4.2): its fundamental matrix from the
+// network's confident matches inside its mask, the 1D search along its epipolar lines with SGM
+// over disparities, and the left-right consistency check -> semi-dense flow on the object.
+// When F cannot be estimated (too few confident matches, degenerate or bad fit) the object
+// falls back to the network's own confident matches, as the paper does.
+#include <string>
+#include <vector>
+
+#include <Eigen/Core>
+#include <opencv2/core.hpp>
+
+#include "semantic_flow/flow_field.h"
+#include "semantic_flow/geometry/fundamental_estimation.h"
+#include "semantic_flow/matcher/feature_map.h"
+#include "semantic_flow/sgm/epipolar_cost_volume.h"
+#include "semantic_flow/sgm/sgm_kernel.h"
+
+namespace semantic_flow {
+
+enum class ObjectFlowStatus {
+  kOk,        // F estimated, SGM along its lines
+  kFallback,  // F failed: the network's confident matches are the object's semi-dense flow
+  kEmpty,     // no pixel in the mask
+};
+const char* toString(ObjectFlowStatus s);
+
+struct ObjectFlowOptions {
+  FundamentalOptions fundamental;  // RANSAC 8-point (inlier threshold, iterations, ...)
+  EpipolarCostOptions cost;        // aggregation 5x5 x 4, cost units
+  SgmParams sgm;                   // P1 = 32, P2 = 256, paths
+  // Disparity range: the 2nd..98th percentile of the inlier matches' disparities, widened by
+  // this margin (pixels) on each side; at most max_labels labels (coarser steps beyond).
+  float disparity_margin_px = 12.f;
+  int max_labels = 192;
+  // Left-right check: round-trip tolerance in pixels.
+  float lr_tolerance_px = 1.5f;
+  // Backward search region: the forward matches splatted into image 2, dilated by this.
+  int backward_dilation_px = 4;
+};
+
+struct ObjectFlowResult {
+  int instance_id = 0;
+  ObjectFlowStatus status = ObjectFlowStatus::kEmpty;
+  std::string status_text;
+  EpipolarFit fit;  // F and its RANSAC statistics (also on fallback)
+  Eigen::Vector2d epipole = Eigen::Vector2d::Zero();  // image 2, pixels (if finite)
+  bool epipole_at_infinity = false;
+  int pixels = 0;             // mask pixels
+  int confident_matches = 0;  // confident network matches inside the mask
+  int sgm_valid = 0;          // pixels with an SGM label
+  int lr_kept = 0;            // pixels surviving the left-right check
+  float disparity_min = 0, disparity_max = 0;
+  FlowField flow;  // image size; valid on the object's surviving pixels
+  double seconds = 0;
+};
+
+// `mask`: CV_8U image-sized, the object's pixels in image 1. `confident`: the matcher's
+// confident matches (FlowField, valid where confident) for the whole image. `features1/2`:
+// full-image features of both frames. `K`: intrinsics (assumedIntrinsics(size) when unknown).
+ObjectFlowResult estimateObjectFlow(const FeatureMap& features1, const FeatureMap& features2,
+                                    const cv::Mat& mask, const FlowField& confident,
+                                    const Eigen::Matrix3d& K, int instance_id,
+                                    const ObjectFlowOptions& options = ObjectFlowOptions());
+
+// The disparity labels for a range [lo, hi] (pixels): 1 px steps, or max_labels evenly spaced.
+std::vector<float> disparitySteps(float lo, float hi, int max_labels);
+
+}  // namespace semantic_flow

@@ -1,0 +1,171 @@
+#include "semantic_flow/sgm/epipolar_cost_volume.h"
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+
+#include <opencv2/imgproc.hpp>
+
+#include "semantic_flow/error.h"
+
+namespace semantic_flow {
+namespace {
+
+float dot(const float* a, const float* b, int n) {
+  float s = 0.f;
+  for (int i = 0; i < n; ++i) s += a[i] * b[i];
+  return s;
+}
+
+// Bilinear score of feature `fa` at image-B position (x, y); NaN outside image B.
+float bilinearScore(const float* fa, const FeatureMap& fb, float x, float y) {
+  if (!(x >= 0.f && y >= 0.f && x <= fb.width - 1 && y <= fb.height - 1)) {
+    return std::numeric_limits<float>::quiet_NaN();
+  }
+  const int x0 = std::min(static_cast<int>(x), fb.width - 2 < 0 ? 0 : fb.width - 2);
+  const int y0 = std::min(static_cast<int>(y), fb.height - 2 < 0 ? 0 : fb.height - 2);
+  const float ax = x - x0, ay = y - y0;
+  const int x1 = std::min(x0 + 1, fb.width - 1), y1 = std::min(y0 + 1, fb.height - 1);
+  const int n = fb.dim;
+  float s = 0.f;
+  const float w00 = (1 - ax) * (1 - ay), w10 = ax * (1 - ay), w01 = (1 - ax) * ay, w11 = ax * ay;
+  if (w00 > 0) s += w00 * dot(fa, fb.at(x0, y0), n);
+  if (w10 > 0) s += w10 * dot(fa, fb.at(x1, y0), n);
+  if (w01 > 0) s += w01 * dot(fa, fb.at(x0, y1), n);
+  if (w11 > 0) s += w11 * dot(fa, fb.at(x1, y1), n);
+  return s;
+}
+
+// The paper's cost aggregation on one label slice: `iterations` times the mean over a
+// window x window neighbourhood of the pixels that have a score (inside the search's mask and
+// in view). Pixels without a score keep NaN.
+void aggregateSlice(cv::Mat& slice, const cv::Mat& mask, int iterations, int window) {
+  if (iterations <= 0 || window <= 1) return;
+  cv::Mat valid = (slice == slice) & mask;  // NaN != NaN
+  cv::Mat validf;
+  valid.convertTo(validf, CV_32F, 1.0 / 255.0);
+  cv::Mat values = slice.clone();
+  values.setTo(0.f, ~valid);
+  cv::Mat count;
+  cv::boxFilter(validf, count, CV_32F, cv::Size(window, window), cv::Point(-1, -1), false,
+                cv::BORDER_CONSTANT);
+  for (int it = 0; it < iterations; ++it) {
+    cv::Mat sum;
+    cv::boxFilter(values, sum, CV_32F, cv::Size(window, window), cv::Point(-1, -1), false,
+                  cv::BORDER_CONSTANT);
+    values = sum / cv::max(count, 1e-6f);
+    values.setTo(0.f, ~valid);
+  }
+  values.copyTo(slice, valid);
+}
+
+}  // namespace
+
+float EpipolarSearch::disparity(int x, int y, float label) const {
+  const int n = labels();
+  const float l = std::clamp(label, 0.f, static_cast<float>(n - 1));
+  const int k = std::min(static_cast<int>(l), n - 2 < 0 ? 0 : n - 2);
+  const float a = l - k;
+  const float step = n == 1 ? steps[0] : (1 - a) * steps[k] + a * steps[k + 1];
+  const float s = scale.empty() ? 1.f : scale.at<float>(y, x);
+  return s * step;
+}
+
+cv::Point2f EpipolarSearch::position(int x, int y, float label) const {
+  const cv::Vec2f q = origin.at<cv::Vec2f>(y, x), dir = direction.at<cv::Vec2f>(y, x);
+  const float d = disparity(x, y, label);
+  return {q[0] + d * dir[0], q[1] + d * dir[1]};
+}
+
+EpipolarSearch makeEpipolarSearch(const EpipolarLineField& field, const cv::Rect& roi,
+                                  const cv::Mat& mask_roi, std::vector<float> steps,
+                                  bool scale_by_delta) {
+  if (mask_roi.size() != roi.size() || mask_roi.type() != CV_8UC1) {
+    throw Error("makeEpipolarSearch: mask must be CV_8U of the roi's size");
+  }
+  if (steps.empty()) throw Error("makeEpipolarSearch: no labels");
+  if (scale_by_delta && field.epipoleAtInfinity()) {
+    throw Error("makeEpipolarSearch: vz-ratio search needs a finite epipole");
+  }
+  EpipolarSearch s;
+  s.roi = roi;
+  s.mask = mask_roi.clone();
+  s.steps = std::move(steps);
+  s.origin.create(roi.size(), CV_32FC2);
+  s.direction.create(roi.size(), CV_32FC2);
+  if (scale_by_delta) s.scale.create(roi.size(), CV_32F);
+  cv::parallel_for_(cv::Range(0, roi.height), [&](const cv::Range& r) {
+    for (int y = r.start; y < r.end; ++y) {
+      for (int x = 0; x < roi.width; ++x) {
+        const Eigen::Vector2d p(x + roi.x, y + roi.y);
+        const Eigen::Vector2d q = field.rotated(p), dir = field.direction(p);
+        s.origin.at<cv::Vec2f>(y, x) =
+            cv::Vec2f(static_cast<float>(q.x()), static_cast<float>(q.y()));
+        s.direction.at<cv::Vec2f>(y, x) =
+            cv::Vec2f(static_cast<float>(dir.x()), static_cast<float>(dir.y()));
+        if (scale_by_delta) s.scale.at<float>(y, x) = static_cast<float>(field.delta(p));
+      }
+    }
+  });
+  return s;
+}
+
+CostVolume buildEpipolarCostVolume(const FeatureMap& fa, const FeatureMap& fb,
+                                   const EpipolarSearch& search, const EpipolarCostOptions& o) {
+  const cv::Rect& roi = search.roi;
+  if (fa.dim != fb.dim || fa.empty() || fb.empty()) {
+    throw Error("buildEpipolarCostVolume: feature maps are empty or of different dimension");
+  }
+  if (roi.x < 0 || roi.y < 0 || roi.br().x > fa.width || roi.br().y > fa.height || roi.width <= 0 ||
+      roi.height <= 0) {
+    throw Error("buildEpipolarCostVolume: roi outside image A's features");
+  }
+  const int n = search.labels();
+  if (n <= 0) throw Error("buildEpipolarCostVolume: no labels");
+  // Planar scores (one roi-sized slice per label) for the window aggregation.
+  std::vector<cv::Mat> slices(n);
+  for (auto& s : slices) s = cv::Mat(roi.size(), CV_32F, cv::Scalar(std::nanf("")));
+  cv::parallel_for_(cv::Range(0, roi.height), [&](const cv::Range& r) {
+    for (int y = r.start; y < r.end; ++y) {
+      const uchar* m = search.mask.ptr<uchar>(y);
+      for (int x = 0; x < roi.width; ++x) {
+        if (!m[x]) continue;
+        const float* f = fa.at(x + roi.x, y + roi.y);
+        for (int k = 0; k < n; ++k) {
+          const cv::Point2f pos = search.position(x, y, static_cast<float>(k));
+          slices[k].at<float>(y, x) = bilinearScore(f, fb, pos.x, pos.y);
+        }
+      }
+    }
+  });
+  cv::parallel_for_(cv::Range(0, n), [&](const cv::Range& r) {
+    for (int k = r.start; k < r.end; ++k)
+      aggregateSlice(slices[k], search.mask, o.aggregation_iterations, o.aggregation_window);
+  });
+  CostVolume costs(roi.height, roi.width, n);
+  costs.fill(static_cast<int16_t>(std::min(o.out_of_view_cost, o.max_cost)));
+  cv::parallel_for_(cv::Range(0, roi.height), [&](const cv::Range& r) {
+    std::vector<float> s(n);
+    for (int y = r.start; y < r.end; ++y) {
+      const uchar* m = search.mask.ptr<uchar>(y);
+      for (int x = 0; x < roi.width; ++x) {
+        if (!m[x]) continue;
+        float best = -std::numeric_limits<float>::infinity();
+        for (int k = 0; k < n; ++k) {
+          s[k] = slices[k].at<float>(y, x);
+          if (s[k] == s[k]) best = std::max(best, s[k]);
+        }
+        if (!std::isfinite(best)) continue;  // every label out of view
+        int16_t* c = costs.at(y, x);
+        for (int k = 0; k < n; ++k) {
+          if (s[k] != s[k]) continue;  // out of view: keep the neutral cost
+          const float v = std::round(o.cost_per_score * (best - s[k]));
+          c[k] = static_cast<int16_t>(std::min(v, static_cast<float>(o.max_cost)));
+        }
+      }
+    }
+  });
+  return costs;
+}
+
+}  // namespace semantic_flow

@@ -1,0 +1,188 @@
+#include "semantic_flow/sgm/object_flow.h"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <sstream>
+
+#include <opencv2/imgproc.hpp>
+
+#include "semantic_flow/error.h"
+#include "semantic_flow/geometry/epipolar.h"
+#include "semantic_flow/geometry/epipolar_lines.h"
+
+namespace semantic_flow {
+namespace {
+
+float percentile(std::vector<float> v, double q) {
+  const size_t i = std::min(v.size() - 1, static_cast<size_t>(q * (v.size() - 1) + 0.5));
+  std::nth_element(v.begin(), v.begin() + static_cast<std::ptrdiff_t>(i), v.end());
+  return v[i];
+}
+
+// The object's semi-dense flow is the network's confident matches inside its mask.
+void useNetworkMatches(ObjectFlowResult& r, const cv::Mat& mask, const FlowField& confident,
+                       const std::string& why) {
+  r.status = ObjectFlowStatus::kFallback;
+  r.status_text = "fallback: " + why;
+  r.flow = FlowField(confident.flow.clone(), cv::Mat::zeros(mask.size(), CV_8U));
+  confident.valid.copyTo(r.flow.valid, mask);
+  r.lr_kept = cv::countNonZero(r.flow.valid);
+}
+
+std::vector<float> rangeSteps(const std::vector<float>& disparities, const ObjectFlowOptions& o,
+                              float* lo_out, float* hi_out) {
+  const float lo = percentile(disparities, 0.02) - o.disparity_margin_px;
+  const float hi = percentile(disparities, 0.98) + o.disparity_margin_px;
+  *lo_out = lo;
+  *hi_out = hi;
+  return disparitySteps(lo, hi, o.max_labels);
+}
+
+}  // namespace
+
+const char* toString(ObjectFlowStatus s) {
+  switch (s) {
+    case ObjectFlowStatus::kOk:
+      return "ok";
+    case ObjectFlowStatus::kFallback:
+      return "fallback";
+    case ObjectFlowStatus::kEmpty:
+      return "empty";
+  }
+  return "?";
+}
+
+std::vector<float> disparitySteps(float lo, float hi, int max_labels) {
+  if (!(hi >= lo) || max_labels < 2) throw Error("disparitySteps: bad range or label count");
+  const int n1 = static_cast<int>(std::floor(hi - lo)) + 1;
+  const int n = std::clamp(n1, 2, max_labels);
+  std::vector<float> steps(n);
+  const float step = n1 <= max_labels ? 1.f : (hi - lo) / (n - 1);
+  for (int i = 0; i < n; ++i) steps[i] = lo + step * i;
+  return steps;
+}
+
+ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, const cv::Mat& mask,
+                                    const FlowField& confident, const Eigen::Matrix3d& K,
+                                    int instance_id, const ObjectFlowOptions& o) {
+  const auto t0 = std::chrono::steady_clock::now();
+  const cv::Size size(f1.width, f1.height);
+  if (mask.size() != size || mask.type() != CV_8UC1 || confident.size() != size ||
+      f2.width != f1.width || f2.height != f1.height) {
+    throw Error("estimateObjectFlow: mask, matches and features must share the image size");
+  }
+  ObjectFlowResult r;
+  r.instance_id = instance_id;
+  r.pixels = cv::countNonZero(mask);
+  r.flow = FlowField(cv::Mat(size, CV_32FC2, cv::Scalar(0, 0)), cv::Mat::zeros(size, CV_8U));
+  auto finish = [&]() {
+    r.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    return r;
+  };
+  if (r.pixels == 0) {
+    r.status_text = "empty mask";
+    return finish();
+  }
+
+  std::vector<cv::Point2f> p1, p2;
+  for (int y = 0; y < size.height; ++y) {
+    const uchar* m = mask.ptr<uchar>(y);
+    const uchar* v = confident.valid.ptr<uchar>(y);
+    const cv::Vec2f* f = confident.flow.ptr<cv::Vec2f>(y);
+    for (int x = 0; x < size.width; ++x) {
+      if (!m[x] || !v[x] || !std::isfinite(f[x][0])) continue;
+      p1.emplace_back(static_cast<float>(x), static_cast<float>(y));
+      p2.emplace_back(x + f[x][0], y + f[x][1]);
+    }
+  }
+  r.confident_matches = static_cast<int>(p1.size());
+  r.fit = estimateFundamental(p1, p2, o.fundamental);
+  if (!r.fit.ok()) {
+    useNetworkMatches(r, mask, confident,
+                      std::string(toString(r.fit.status)) + ": " + r.fit.reason);
+    return finish();
+  }
+
+  const EpipolarLineField field(r.fit.F, size, K, mask);
+  r.epipole_at_infinity = field.epipoleAtInfinity();
+  r.epipole = field.epipole();
+  std::vector<float> d_fwd, d_bwd;
+  for (size_t i = 0; i < p1.size(); ++i) {
+    if (!r.fit.inliers[i]) continue;
+    const Eigen::Vector2d a(p1[i].x, p1[i].y), b(p2[i].x, p2[i].y);
+    d_fwd.push_back(static_cast<float>(field.disparity(a, b)));
+  }
+  const std::vector<float> steps = rangeSteps(d_fwd, o, &r.disparity_min, &r.disparity_max);
+
+  // Forward: image 1 -> image 2 over the object's bounding box.
+  const cv::Rect roi = cv::boundingRect(mask);
+  const EpipolarSearch search = makeEpipolarSearch(field, roi, mask(roi), steps, false);
+  const CostVolume costs = buildEpipolarCostVolume(f1, f2, search, o.cost);
+  const SgmResult fwd = semiGlobalMatching(costs, search.mask, o.sgm);
+  r.sgm_valid = cv::countNonZero(fwd.label >= 0);
+
+  // Backward: image 2 -> image 1 over where the object landed.
+  cv::Mat mask2 = cv::Mat::zeros(size, CV_8U);
+  for (int y = 0; y < roi.height; ++y) {
+    for (int x = 0; x < roi.width; ++x) {
+      const float l = fwd.subpixel.at<float>(y, x);
+      if (!(l >= 0)) continue;
+      const cv::Point2f q = search.position(x, y, l);
+      const int qx = cvRound(q.x), qy = cvRound(q.y);
+      if (qx >= 0 && qy >= 0 && qx < size.width && qy < size.height) mask2.at<uchar>(qy, qx) = 255;
+    }
+  }
+  if (cv::countNonZero(mask2) == 0) {
+    r.status = ObjectFlowStatus::kOk;
+    r.status_text = "ok (every SGM match left the image)";
+    return finish();
+  }
+  const int k = 2 * o.backward_dilation_px + 1;
+  cv::dilate(mask2, mask2, cv::getStructuringElement(cv::MORPH_ELLIPSE, cv::Size(k, k)));
+  const EpipolarLineField back(r.fit.F.transpose(), size, K, mask2);
+  for (size_t i = 0; i < p1.size(); ++i) {
+    if (!r.fit.inliers[i]) continue;
+    const Eigen::Vector2d a(p1[i].x, p1[i].y), b(p2[i].x, p2[i].y);
+    d_bwd.push_back(static_cast<float>(back.disparity(b, a)));
+  }
+  float blo = 0, bhi = 0;
+  const std::vector<float> steps_b = rangeSteps(d_bwd, o, &blo, &bhi);
+  const cv::Rect roi2 = cv::boundingRect(mask2);
+  const EpipolarSearch search_b = makeEpipolarSearch(back, roi2, mask2(roi2), steps_b, false);
+  const SgmResult bwd =
+      semiGlobalMatching(buildEpipolarCostVolume(f2, f1, search_b, o.cost), search_b.mask, o.sgm);
+
+  LeftRightMapping mapping;
+  mapping.to_image2 = [&](cv::Point p, float l) {
+    const cv::Point2f q = search.position(p.x, p.y, l);
+    return cv::Point2f(q.x - roi2.x, q.y - roi2.y);
+  };
+  mapping.to_image1 = [&](cv::Point p, float l) {
+    const cv::Point2f q = search_b.position(p.x, p.y, l);
+    return cv::Point2f(q.x - roi.x, q.y - roi.y);
+  };
+  LeftRightStats stats;
+  const cv::Mat kept =
+      leftRightCheck(fwd.subpixel, bwd.subpixel, mapping, o.lr_tolerance_px, &stats);
+  r.lr_kept = stats.kept();
+  for (int y = 0; y < roi.height; ++y) {
+    for (int x = 0; x < roi.width; ++x) {
+      const float l = kept.at<float>(y, x);
+      if (!(l >= 0) || !search.mask.at<uchar>(y, x)) continue;
+      const cv::Point2f q = search.position(x, y, l);
+      const int gx = x + roi.x, gy = y + roi.y;
+      r.flow.flow.at<cv::Vec2f>(gy, gx) = cv::Vec2f(q.x - gx, q.y - gy);
+      r.flow.valid.at<uchar>(gy, gx) = 255;
+    }
+  }
+  r.status = ObjectFlowStatus::kOk;
+  std::ostringstream text;
+  text << "ok: F from " << r.fit.num_inliers << "/" << r.fit.num_matches << " matches, rms "
+       << r.fit.inlier_rms_px << " px; " << steps.size() << " labels [" << r.disparity_min << ", "
+       << r.disparity_max << "] px; kept " << r.lr_kept << "/" << r.sgm_valid << " after LR";
+  r.status_text = text.str();
+  return finish();
+}
+
+}  // namespace semantic_flow

@@ -1,0 +1,180 @@
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <random>
+
+#include "semantic_flow/error.h"
+#include "semantic_flow/geometry/epipolar.h"
+#include "semantic_flow/geometry/rigid_motion.h"
+#include "semantic_flow/sgm/object_flow.h"
+
+namespace sf = semantic_flow;
+
+namespace {
+
+// A curved, textured object (the cylinder-like surface Z = d + a X^2 in object coordinates,
+// which are camera 1's; not planar, which would make F undetermined) seen in two frames with
+// known rigid motion. Features are a smooth random function of the surface point, so
+// corresponding pixels have equal features and the true flow is known exactly.
+struct PlaneScene {
+  cv::Size size{192, 112};
+  Eigen::Matrix3d K;
+  sf::RigidMotion motion;
+  // ~1 m of depth relief across the object, so F is well determined (every object ray hits:
+  // 4 a d (x/f)^2 < 1 for |x/f| <= 0.31).
+  double d = 6.0, a = 0.35;
+  cv::Rect object{50, 30, 80, 50};
+  int dim = 24;
+  std::vector<Eigen::Vector3d> freq;  // per feature channel: (fx, fy, phase)
+
+  explicit PlaneScene(const sf::RigidMotion& m) : motion(m) {
+    K << 150, 0, 95.5, 0, 150, 55.5, 0, 0, 1;
+    std::mt19937 rng(11);
+    std::uniform_real_distribution<double> f(-20.0, 20.0), ph(0, 6.28);  // rad per metre
+    for (int c = 0; c < dim; ++c) freq.emplace_back(f(rng), f(rng), ph(rng));
+  }
+  // First intersection of the line o + s v (object coordinates) with Z = d + a X^2.
+  Eigen::Vector3d intersect(const Eigen::Vector3d& o, const Eigen::Vector3d& v) const {
+    const double A = a * v.x() * v.x(), B = 2 * a * o.x() * v.x() - v.z(),
+                 C = a * o.x() * o.x() + d - o.z();
+    double s;
+    if (std::abs(A) < 1e-12) {
+      s = -C / B;
+    } else {
+      const double disc = std::sqrt(B * B - 4 * A * C);
+      const double s1 = (-B - disc) / (2 * A), s2 = (-B + disc) / (2 * A);
+      s = (s1 > 0 && (s1 < s2 || s2 <= 0)) ? s1 : s2;
+    }
+    return o + s * v;
+  }
+  // Surface point seen at pixel p of camera 1 (object coordinates = camera-1 coordinates).
+  Eigen::Vector3d hit1(double x, double y) const {
+    return intersect(Eigen::Vector3d::Zero(), K.inverse() * Eigen::Vector3d(x, y, 1));
+  }
+  // Object point seen at pixel p of camera 2: the camera-2 ray in object coordinates.
+  Eigen::Vector3d hit2(double x, double y) const {
+    const sf::RigidMotion back = motion.inverse();
+    return intersect(back.t, back.R * (K.inverse() * Eigen::Vector3d(x, y, 1)));
+  }
+  void feature(const Eigen::Vector3d& X, float* out) const {
+    for (int c = 0; c < dim; ++c)
+      out[c] =
+          static_cast<float>(std::sin(freq[c].x() * X.x() + freq[c].y() * X.y() + freq[c].z()));
+  }
+  sf::FeatureMap features(bool second) const {
+    sf::FeatureMap f(size.width, size.height, dim);
+    for (int y = 0; y < size.height; ++y)
+      for (int x = 0; x < size.width; ++x) feature(second ? hit2(x, y) : hit1(x, y), f.at(x, y));
+    return f;
+  }
+  cv::Vec2f trueFlow(int x, int y) const {
+    const Eigen::Vector3d X2 = motion.apply(hit1(x, y));
+    const Eigen::Vector3d p = K * X2;
+    return cv::Vec2f(static_cast<float>(p.x() / p.z() - x), static_cast<float>(p.y() / p.z() - y));
+  }
+  cv::Mat mask() const {
+    cv::Mat m = cv::Mat::zeros(size, CV_8U);
+    m(object).setTo(255);
+    return m;
+  }
+  // Confident matches: the true flow on every `step`-th pixel of the object, with a share of
+  // gross outliers.
+  sf::FlowField matches(int step, double outlier_share) const {
+    sf::FlowField c(cv::Mat(size, CV_32FC2, cv::Scalar(0, 0)), cv::Mat::zeros(size, CV_8U));
+    std::mt19937 rng(5);
+    std::uniform_real_distribution<double> u(0, 1), off(-20, 20);
+    for (int y = object.y; y < object.br().y; y += step) {
+      for (int x = object.x; x < object.br().x; x += step) {
+        cv::Vec2f f = trueFlow(x, y);
+        if (u(rng) < outlier_share)
+          f += cv::Vec2f(static_cast<float>(off(rng)), static_cast<float>(off(rng)));
+        c.flow.at<cv::Vec2f>(y, x) = f;
+        c.valid.at<uchar>(y, x) = 255;
+      }
+    }
+    return c;
+  }
+};
+
+// Share (%) of the object's valid output pixels off by more than 3 px (KITTI's outlier
+// distance), their mean end-point error, and the density.
+void score(const PlaneScene& s, const sf::FlowField& out, double* fl, double* epe,
+           double* density) {
+  int valid = 0, bad = 0, total = 0;
+  double sum = 0;
+  for (int y = s.object.y; y < s.object.br().y; ++y) {
+    for (int x = s.object.x; x < s.object.br().x; ++x) {
+      ++total;
+      if (!out.valid.at<uchar>(y, x)) continue;
+      ++valid;
+      const cv::Vec2f e = out.flow.at<cv::Vec2f>(y, x) - s.trueFlow(x, y);
+      bad += cv::norm(e) > 3.0;
+      sum += cv::norm(e);
+    }
+  }
+  *fl = valid ? 100.0 * bad / valid : 100.0;
+  *epe = valid ? sum / valid : 1e9;
+  *density = 100.0 * valid / total;
+}
+
+void expectAccurate(const sf::RigidMotion& motion) {
+  const PlaneScene s(motion);
+  const sf::ObjectFlowResult r = sf::estimateObjectFlow(s.features(false), s.features(true),
+                                                        s.mask(), s.matches(3, 0.2), s.K, 7);
+  ASSERT_EQ(r.status, sf::ObjectFlowStatus::kOk) << r.status_text;
+  EXPECT_EQ(r.instance_id, 7);
+  double fl = 0, epe = 0, density = 0;
+  score(s, r.flow, &fl, &epe, &density);
+  EXPECT_LT(fl, 1.0) << r.status_text;  // > 3 px errors on surviving pixels
+  EXPECT_LT(epe, 0.5) << r.status_text;
+  EXPECT_GT(density, 60.0) << r.status_text;
+  // The estimated F explains the true correspondences.
+  double worst = 0, sum = 0;
+  int n = 0;
+  for (int y = s.object.y; y < s.object.br().y; y += 7) {
+    for (int x = s.object.x; x < s.object.br().x; x += 7) {
+      const cv::Vec2f f = s.trueFlow(x, y);
+      const double e =
+          sf::epipolarDistance(r.fit.F, Eigen::Vector2d(x, y), Eigen::Vector2d(x + f[0], y + f[1]));
+      worst = std::max(worst, e);
+      sum += e;
+      ++n;
+    }
+  }
+  EXPECT_LT(sum / n, 0.25);  // the goal: mean F error < 1 px
+  EXPECT_LT(worst, 1.0);
+}
+
+}  // namespace
+
+TEST(ObjectFlow, OncomingCarExpansion) {
+  expectAccurate(sf::RigidMotion(sf::rotationY(0.02), Eigen::Vector3d(0.1, 0.0, -1.5)));
+}
+
+TEST(ObjectFlow, CarCrossingInFrontOfAStaticCamera) {
+  // Motion parallel to the image plane: epipole at infinity, no vz-ratio exists.
+  expectAccurate(sf::RigidMotion(Eigen::Matrix3d::Identity(), Eigen::Vector3d(1.2, 0.0, 0.0)));
+}
+
+TEST(ObjectFlow, CarDrivingAwayWhileChangingLanesContracts) {
+  expectAccurate(sf::RigidMotion(sf::rotationY(-0.03), Eigen::Vector3d(-1.6, 0.0, 1.5)));
+}
+
+TEST(ObjectFlow, TooFewConfidentMatchesFallsBackToTheNetworkMatches) {
+  const PlaneScene s(sf::RigidMotion(Eigen::Matrix3d::Identity(), Eigen::Vector3d(0.5, 0, 0)));
+  const sf::FlowField few = s.matches(25, 0.0);  // a handful of matches
+  const sf::ObjectFlowResult r =
+      sf::estimateObjectFlow(s.features(false), s.features(true), s.mask(), few, s.K, 3);
+  EXPECT_EQ(r.status, sf::ObjectFlowStatus::kFallback);
+  EXPECT_EQ(r.fit.status, sf::FitStatus::TooFewMatches);
+  EXPECT_EQ(cv::countNonZero(r.flow.valid), cv::countNonZero(few.valid));
+}
+
+TEST(ObjectFlow, EmptyMaskAndBadSizes) {
+  const PlaneScene s(sf::RigidMotion(Eigen::Matrix3d::Identity(), Eigen::Vector3d(0.5, 0, 0)));
+  const sf::FeatureMap f = s.features(false);
+  const sf::FlowField m = s.matches(3, 0);
+  EXPECT_EQ(sf::estimateObjectFlow(f, f, cv::Mat::zeros(s.size, CV_8U), m, s.K, 1).status,
+            sf::ObjectFlowStatus::kEmpty);
+  EXPECT_THROW(sf::estimateObjectFlow(f, f, cv::Mat::zeros(10, 10, CV_8U), m, s.K, 1), sf::Error);
+}
