@@ -1,0 +1,492 @@
+#include "semantic_flow/matcher/topk_matches.h"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <limits>
+#include <string>
+
+#include <opencv2/core/utility.hpp>
+
+#include "match_kernels.h"
+#include "semantic_flow/error.h"
+
+namespace semantic_flow {
+
+using detail::BoundedList;
+using detail::Candidate;
+
+SearchWindow SearchWindow::forImageWidth(int width) {
+  if (width <= 0) throw Error("SearchWindow::forImageWidth: width must be positive");
+  // KITTI: 1242 px wide, window 400x200 (half sizes 200, 100).
+  const double scale = width / 1242.0;
+  return SearchWindow(std::max(1, static_cast<int>(std::lround(200.0 * scale))),
+                      std::max(1, static_cast<int>(std::lround(100.0 * scale))));
+}
+
+TopKMatches::TopKMatches(int width, int height, int k, const SearchWindow& window)
+    : width_(width), height_(height), k_(k), window_(window) {
+  if (width < 0 || height < 0) throw Error("TopKMatches: negative size");
+  if (k < 1 || k > std::numeric_limits<uint16_t>::max()) {
+    throw Error("TopKMatches: k must be in [1, 65535], got " + std::to_string(k));
+  }
+  const size_t n = static_cast<size_t>(width) * height;
+  labels_.assign(n * k, -1);
+  scores_.assign(n * k, -std::numeric_limits<float>::infinity());
+  counts_.assign(n, 0);
+}
+
+void TopKMatches::setCount(int x, int y, int n) {
+  if (n < 0 || n > k_) throw Error("TopKMatches::setCount: count out of range");
+  counts_[index(x, y)] = static_cast<uint16_t>(n);
+  int32_t* l = labels(x, y);
+  float* s = scores(x, y);
+  for (int i = n; i < k_; ++i) {
+    l[i] = -1;
+    s[i] = -std::numeric_limits<float>::infinity();
+  }
+}
+
+cv::Mat TopKMatches::bestFlow() const {
+  cv::Mat flow(height_, width_, CV_32FC2);
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  for (int y = 0; y < height_; ++y) {
+    auto* row = flow.ptr<cv::Vec2f>(y);
+    for (int x = 0; x < width_; ++x) {
+      if (count(x, y) == 0) {
+        row[x] = cv::Vec2f(nan, nan);
+      } else {
+        const int32_t l = labels(x, y)[0];
+        row[x] = cv::Vec2f(static_cast<float>(window_.dx(l)), static_cast<float>(window_.dy(l)));
+      }
+    }
+  }
+  return flow;
+}
+
+cv::Mat TopKMatches::bestScore() const {
+  cv::Mat score(height_, width_, CV_32F);
+  for (int y = 0; y < height_; ++y) {
+    auto* row = score.ptr<float>(y);
+    for (int x = 0; x < width_; ++x) {
+      row[x] = count(x, y) ? scores(x, y)[0] : std::numeric_limits<float>::quiet_NaN();
+    }
+  }
+  return score;
+}
+
+namespace {
+
+void checkPair(const FeatureMap& first, const FeatureMap& second, const char* who) {
+  const std::string w(who);
+  if (first.empty() || second.empty() || first.width <= 0 || first.height <= 0 || first.dim <= 0) {
+    throw Error(w + ": empty feature map");
+  }
+  if (first.width != second.width || first.height != second.height || first.dim != second.dim) {
+    throw Error(w + ": feature maps differ in size (" + std::to_string(first.width) + "x" +
+                std::to_string(first.height) + "x" + std::to_string(first.dim) + " vs " +
+                std::to_string(second.width) + "x" + std::to_string(second.height) + "x" +
+                std::to_string(second.dim) + ")");
+  }
+  const size_t expected = static_cast<size_t>(first.width) * first.height * first.dim;
+  if (first.data.size() != expected || second.data.size() != expected) {
+    throw Error(w + ": feature map data size does not match width*height*dim");
+  }
+}
+
+void checkWindowAndK(const SearchWindow& window, int k, const char* who) {
+  const std::string w(who);
+  if (window.rx < 0 || window.ry < 0) throw Error(w + ": negative search window");
+  if (k < 1) throw Error(w + ": k must be >= 1");
+  if (k > window.numLabels()) {
+    throw Error(w + ": k = " + std::to_string(k) + " exceeds the " +
+                std::to_string(window.numLabels()) + " labels of the search window");
+  }
+}
+
+// Rows are split into more stripes than threads so that uneven rows (borders, textureless
+// areas with many candidates) balance out.
+double stripesFor(int rows) {
+  return std::min<double>(rows, 4.0 * cv::getNumThreads() + 4.0);
+}
+
+// One pyramid level: both images quantised (match_kernels.h) and the window at this scale.
+struct Level {
+  detail::QuantizedMap first;
+  detail::QuantizedMap second;
+  SearchWindow window;
+  float scale = 1.f;  // score = scale * (integer dot - offset sum of the candidate)
+
+  Level(const FeatureMap& a, const FeatureMap& b, const SearchWindow& w)
+      : first(detail::quantize(a, true)),
+        second(detail::quantize(b, false)),
+        window(w),
+        scale(first.scale * second.scale) {}
+  int width() const { return first.width; }
+  int height() const { return first.height; }
+  float score(int32_t dot, int x2, int y2) const {
+    return scale * static_cast<float>(dot - second.offsetSum(x2, y2));
+  }
+};
+
+// Exhaustive search of `roi` into `out` (roi-sized). Queries are processed in tiles of consecutive
+// pixels of one row: each second-image vector is loaded once per tile and scored against the
+// tile's queries from L1 (cpu-budget.md: banding pays 2.4x), four dot products at a time.
+void exhaustiveInto(const Level& lv, const cv::Rect& roi, TopKMatches& out) {
+  constexpr int kTile = 8;
+  const int k = out.k();
+  const SearchWindow& window = lv.window;
+  const int stride = lv.first.stride;
+  cv::parallel_for_(
+      cv::Range(0, roi.height),
+      [&](const cv::Range& rows) {
+        std::vector<BoundedList> lists;
+        for (int ry = rows.start; ry < rows.end; ++ry) {
+          const int y = roi.y + ry;
+          for (int tx = 0; tx < roi.width; tx += kTile) {
+            const int x0 = roi.x + tx;
+            const int nq = std::min(kTile, roi.width - tx);
+            lists.clear();
+            for (int q = 0; q < nq; ++q) {
+              lists.emplace_back(out.scores(tx + q, ry), out.labels(tx + q, ry), k);
+            }
+            for (int dy = -window.ry; dy <= window.ry; ++dy) {
+              const int y2 = y + dy;
+              if (y2 < 0 || y2 >= lv.height()) continue;
+              const int x2_lo = std::max(0, x0 - window.rx);
+              const int x2_hi = std::min(lv.width() - 1, x0 + nq - 1 + window.rx);
+              for (int x2 = x2_lo; x2 <= x2_hi; ++x2) {
+                const uint8_t* b = lv.second.at(x2, y2);
+                // Tile pixels q with |x2 - (x0 + q)| <= rx, in groups of four (a short group
+                // repeats its last query; the extra results are dropped).
+                const int q_lo = std::max(0, x2 - window.rx - x0);
+                const int q_hi = std::min(nq - 1, x2 + window.rx - x0);
+                for (int q = q_lo; q <= q_hi; q += 4) {
+                  const uint8_t* as[4];
+                  const uint8_t* bs[4] = {b, b, b, b};
+                  for (int j = 0; j < 4; ++j) as[j] = lv.first.at(x0 + std::min(q + j, q_hi), y);
+                  int32_t dots[4];
+                  detail::dotU8S8x4(as, bs, stride, dots);
+                  for (int j = 0; j < 4 && q + j <= q_hi; ++j) {
+                    lists[q + j].insert(lv.score(dots[j], x2, y2),
+                                        window.label(x2 - x0 - q - j, dy));
+                  }
+                }
+              }
+            }
+            for (int q = 0; q < nq; ++q) out.setCount(tx + q, ry, lists[q].size());
+          }
+        }
+      },
+      stripesFor(roi.height));
+}
+
+// ---------------------------------------------------------------- fast search
+
+// 2x2 average with ceil sizes: the coarse feature of a block is the mean of its fine features,
+// so a coarse dot product is the mean correlation of the blocks (a smoothed matching score).
+FeatureMap downsample(const FeatureMap& f) {
+  FeatureMap out((f.width + 1) / 2, (f.height + 1) / 2, f.dim);
+  cv::parallel_for_(cv::Range(0, out.height), [&](const cv::Range& rows) {
+    for (int y = rows.start; y < rows.end; ++y) {
+      for (int x = 0; x < out.width; ++x) {
+        float* o = out.at(x, y);
+        int n = 0;
+        for (int yy = 2 * y; yy <= std::min(2 * y + 1, f.height - 1); ++yy) {
+          for (int xx = 2 * x; xx <= std::min(2 * x + 1, f.width - 1); ++xx) {
+            const float* in = f.at(xx, yy);
+            for (int c = 0; c < f.dim; ++c) o[c] += in[c];
+            ++n;
+          }
+        }
+        const float inv = 1.f / n;
+        for (int c = 0; c < f.dim; ++c) o[c] *= inv;
+      }
+    }
+  });
+  return out;
+}
+
+SearchWindow halve(const SearchWindow& w) {
+  // Ceil so that the coarse window still covers the fine one after doubling.
+  return SearchWindow((w.rx + 1) / 2, (w.ry + 1) / 2);
+}
+
+// Per-stripe scratch of the fast search: a visited stamp per label (nothing is cleared between
+// pixels), the scored candidates of the current pixel and the ones still to score.
+class Scratch {
+ public:
+  explicit Scratch(int labels) : stamp_(static_cast<size_t>(labels), 0) {
+    scored.reserve(1024);
+    pending_.reserve(1024);
+  }
+  void nextPixel() {
+    if (++current_ == 0) {  // wrapped: old stamps could collide
+      std::fill(stamp_.begin(), stamp_.end(), 0);
+      current_ = 1;
+    }
+    scored.clear();
+    pending_.clear();
+  }
+  // True the first time `label` is seen for the current pixel.
+  bool visit(int32_t label) {
+    if (stamp_[label] == current_) return false;
+    stamp_[label] = current_;
+    return true;
+  }
+  // Label (dx, dy) for pixel (x, y), queued if it is new for this pixel, inside the window and
+  // lands inside the second image.
+  void offer(const Level& lv, int x, int y, int dx, int dy) {
+    if (!lv.window.contains(dx, dy)) return;
+    const int x2 = x + dx;
+    const int y2 = y + dy;
+    if (x2 < 0 || y2 < 0 || x2 >= lv.width() || y2 >= lv.height()) return;
+    const int32_t label = lv.window.label(dx, dy);
+    if (visit(label)) pending_.push_back({label, x2, y2});
+  }
+  // Scores the queued labels four at a time and appends them to `scored`.
+  void scorePending(const Level& lv, int x, int y) {
+    const uint8_t* a = lv.first.at(x, y);
+    const uint8_t* as[4] = {a, a, a, a};
+    const size_t n = pending_.size();
+    for (size_t i = 0; i < n; i += 4) {
+      const uint8_t* bs[4];
+      for (size_t j = 0; j < 4; ++j) {
+        const Pending& p = pending_[std::min(i + j, n - 1)];
+        bs[j] = lv.second.at(p.x2, p.y2);
+      }
+      int32_t dots[4];
+      detail::dotU8S8x4(as, bs, lv.first.stride, dots);
+      for (size_t j = 0; j < 4 && i + j < n; ++j) {
+        const Pending& p = pending_[i + j];
+        scored.push_back({lv.score(dots[j], p.x2, p.y2), p.label});
+      }
+    }
+    pending_.clear();
+  }
+  // Scores what is queued and keeps the best k as pixel (x, y) of `out` (see selectBest for
+  // `sorted`).
+  void store(const Level& lv, int x, int y, TopKMatches& out, bool sorted) {
+    scorePending(lv, x, y);
+    const int size = static_cast<int>(scored.size());
+    const int n = std::min(out.k(), size);
+    detail::selectBest(scored.data(), size, n, sorted);
+    float* sc = out.scores(x, y);
+    int32_t* lb = out.labels(x, y);
+    for (int i = 0; i < n; ++i) {
+      sc[i] = scored[i].score;
+      lb[i] = scored[i].label;
+    }
+    out.setCount(x, y, n);
+  }
+
+  std::vector<Candidate> scored;
+
+ private:
+  struct Pending {
+    int32_t label;
+    int x2, y2;
+  };
+  std::vector<uint32_t> stamp_;
+  uint32_t current_ = 0;
+  std::vector<Pending> pending_;
+};
+
+// Level l from the parent level l+1: each parent label D becomes 2D + {-r..r}^2.
+TopKMatches refineFromParent(const Level& lv, const TopKMatches& parent, int k, int radius,
+                             bool sorted) {
+  TopKMatches out(lv.width(), lv.height(), k, lv.window);
+  const SearchWindow& pw = parent.window();
+  cv::parallel_for_(
+      cv::Range(0, lv.height()),
+      [&](const cv::Range& rows) {
+        Scratch s(lv.window.numLabels());
+        for (int y = rows.start; y < rows.end; ++y) {
+          const int py = std::min(y / 2, parent.height() - 1);
+          for (int x = 0; x < lv.width(); ++x) {
+            const int px = std::min(x / 2, parent.width() - 1);
+            s.nextPixel();
+            const int n = parent.count(px, py);
+            const int32_t* pl = parent.labels(px, py);
+            for (int i = 0; i < n; ++i) {
+              const int cx = 2 * pw.dx(pl[i]);
+              const int cy = 2 * pw.dy(pl[i]);
+              for (int ey = -radius; ey <= radius; ++ey) {
+                for (int ex = -radius; ex <= radius; ++ex) s.offer(lv, x, y, cx + ex, cy + ey);
+              }
+            }
+            s.store(lv, x, y, out, sorted);
+          }
+        }
+      },
+      stripesFor(lv.height()));
+  return out;
+}
+
+// One Jacobi pass of PatchMatch propagation + random search: each pixel keeps its own candidates
+// and scores the labels of its 4-neighbours it does not hold yet plus random labels around its
+// best one (radius halving from the whole window). Jacobi (read `in`, write a copy) rather than
+// the sequential raster order of PatchMatch so that rows can run in parallel; the coarse-to-fine
+// initialisation leaves mostly local corrections, which a few passes deliver.
+void propagate(const Level& lv, const TopKMatches& in, int samples, uint64_t seed, bool sorted,
+               TopKMatches& out) {
+  const int w = in.width();
+  const int h = in.height();
+  const SearchWindow& win = lv.window;
+  cv::parallel_for_(
+      cv::Range(0, h),
+      [&](const cv::Range& rows) {
+        Scratch s(win.numLabels());
+        for (int y = rows.start; y < rows.end; ++y) {
+          for (int x = 0; x < w; ++x) {
+            s.nextPixel();
+            const int n = in.count(x, y);
+            const int32_t* own = in.labels(x, y);
+            const float* own_s = in.scores(x, y);
+            for (int i = 0; i < n; ++i) {
+              s.visit(own[i]);
+              s.scored.push_back({own_s[i], own[i]});
+            }
+            const int nx[4] = {x - 1, x + 1, x, x};
+            const int ny[4] = {y, y, y - 1, y + 1};
+            for (int j = 0; j < 4; ++j) {
+              if (nx[j] < 0 || ny[j] < 0 || nx[j] >= w || ny[j] >= h) continue;
+              const int m = in.count(nx[j], ny[j]);
+              const int32_t* nl = in.labels(nx[j], ny[j]);
+              for (int i = 0; i < m; ++i) s.offer(lv, x, y, win.dx(nl[i]), win.dy(nl[i]));
+            }
+            if (n > 0 && samples > 0) {
+              const int bx = win.dx(own[0]);
+              const int by = win.dy(own[0]);
+              uint64_t r = detail::mix64(seed ^ (static_cast<uint64_t>(y) * w + x));
+              for (int i = 0; i < samples; ++i) {
+                const int rx = std::max(1, win.rx >> i);
+                const int ry = std::max(1, win.ry >> i);
+                r = detail::mix64(r);
+                const int dx = bx + static_cast<int>((r & 0xffffffffu) % (2u * rx + 1)) - rx;
+                const int dy = by + static_cast<int>((r >> 32) % (2u * ry + 1)) - ry;
+                s.offer(lv, x, y, dx, dy);
+              }
+            }
+            s.store(lv, x, y, out, sorted);
+          }
+        }
+      },
+      stripesFor(h));
+}
+
+}  // namespace
+
+TopKMatches exhaustiveTopK(const FeatureMap& first, const FeatureMap& second,
+                           const SearchWindow& window, int k, cv::Rect roi) {
+  checkPair(first, second, "exhaustiveTopK");
+  checkWindowAndK(window, k, "exhaustiveTopK");
+  const cv::Rect image(0, 0, first.width, first.height);
+  if (roi.empty()) roi = image;
+  if ((roi & image) != roi) throw Error("exhaustiveTopK: roi outside the image");
+  TopKMatches out(roi.width, roi.height, k, window);
+  exhaustiveInto(Level(first, second, window), roi, out);
+  return out;
+}
+
+TopKMatches fastTopK(const FeatureMap& first, const FeatureMap& second, const SearchWindow& window,
+                     const TopKSearchOptions& options) {
+  checkPair(first, second, "fastTopK");
+  checkWindowAndK(window, options.k, "fastTopK");
+  if (options.coarse_k < options.k) throw Error("fastTopK: coarse_k must be >= k");
+  if (options.coarsest_max_labels < 1 || options.refine_radius < 0 ||
+      options.propagation_passes < 0 || options.random_samples < 0) {
+    throw Error("fastTopK: invalid search options");
+  }
+  // Pyramid: stop when the window is small enough for exhaustive search, or when a further
+  // level would leave fewer labels than coarse_k or an image too small to match.
+  std::vector<Level> levels;
+  levels.emplace_back(first, second, window);
+  {
+    FeatureMap a, b;  // the float maps of the current coarsest level (after the first)
+    const FeatureMap* fa = &first;
+    const FeatureMap* fb = &second;
+    while (levels.back().window.numLabels() > options.coarsest_max_labels) {
+      const SearchWindow coarse_window = halve(levels.back().window);
+      if (coarse_window.numLabels() < options.coarse_k || fa->width < 8 || fa->height < 8) break;
+      FeatureMap ca = downsample(*fa);
+      FeatureMap cb = downsample(*fb);
+      a = std::move(ca);
+      b = std::move(cb);
+      fa = &a;
+      fb = &b;
+      levels.emplace_back(a, b, coarse_window);
+    }
+  }
+
+  const int top = static_cast<int>(levels.size()) - 1;
+  const auto kAt = [&](int l) { return l == 0 ? options.k : options.coarse_k; };
+  const Level& coarsest = levels[top];
+  TopKMatches current(coarsest.width(), coarsest.height(), kAt(top), coarsest.window);
+  exhaustiveInto(coarsest, cv::Rect(0, 0, coarsest.width(), coarsest.height()), current);
+  // Intermediate lists are only partially ordered (best first, worst last); the last step sorts.
+  for (int l = top - 1; l >= 0; --l) {
+    const int passes = options.propagation_passes;
+    current =
+        refineFromParent(levels[l], current, kAt(l), options.refine_radius, l == 0 && passes == 0);
+    TopKMatches next(current.width(), current.height(), current.k(), current.window());
+    for (int p = 0; p < passes; ++p) {
+      propagate(levels[l], current, options.random_samples,
+                detail::mix64(options.seed + 1000003ull * l + p), l == 0 && p == passes - 1, next);
+      std::swap(current, next);
+    }
+  }
+  return current;
+}
+
+TopKRecall measureRecall(const FeatureMap& first, const FeatureMap& second, const TopKMatches& fast,
+                         cv::Rect crop) {
+  checkPair(first, second, "measureRecall");
+  if (fast.width() != first.width || fast.height() != first.height) {
+    throw Error("measureRecall: the fast result does not cover the feature maps");
+  }
+  crop &= cv::Rect(0, 0, first.width, first.height);
+  if (crop.empty()) throw Error("measureRecall: empty crop");
+  const auto t0 = std::chrono::steady_clock::now();
+  const TopKMatches ref = exhaustiveTopK(first, second, fast.window(), fast.k(), crop);
+  TopKRecall r;
+  r.exhaustive_seconds =
+      std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  const SearchWindow& win = fast.window();
+  double overlap = 0, ratio = 0;
+  int top1 = 0, within1 = 0, ratio_n = 0;
+  for (int y = 0; y < crop.height; ++y) {
+    for (int x = 0; x < crop.width; ++x) {
+      const int n_ref = ref.count(x, y);
+      if (n_ref == 0) continue;
+      ++r.pixels;
+      const int fx = crop.x + x, fy = crop.y + y;
+      const int n_fast = fast.count(fx, fy);
+      if (n_fast == 0) continue;
+      const int32_t a = fast.labels(fx, fy)[0];
+      const int32_t b = ref.labels(x, y)[0];
+      top1 += a == b;
+      within1 += std::abs(win.dx(a) - win.dx(b)) <= 1 && std::abs(win.dy(a) - win.dy(b)) <= 1;
+      const int32_t* rl = ref.labels(x, y);
+      int common = 0;
+      for (int i = 0; i < n_fast; ++i) {
+        common += std::find(rl, rl + n_ref, fast.labels(fx, fy)[i]) != rl + n_ref;
+      }
+      overlap += static_cast<double>(common) / n_ref;
+      const float best = ref.scores(x, y)[0];
+      if (best > 0) {
+        ratio += fast.scores(fx, fy)[0] / best;
+        ++ratio_n;
+      }
+    }
+  }
+  if (r.pixels > 0) {
+    r.top1 = static_cast<double>(top1) / r.pixels;
+    r.top1_within1 = static_cast<double>(within1) / r.pixels;
+    r.topk_overlap = overlap / r.pixels;
+  }
+  r.top1_score_ratio = ratio_n ? ratio / ratio_n : 0;
+  return r;
+}
+
+}  // namespace semantic_flow
