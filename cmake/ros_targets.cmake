@@ -1,2 +1,42 @@
 # ROS targets: the nodelet library, the standalone node, rostests and launch-file checks.
 # Included from CMakeLists.txt once src/ros has sources.
+add_library(semantic_flow_nodelet src/ros/flow_nodelet.cpp src/ros/message_conversions.cpp)
+target_include_directories(semantic_flow_nodelet PUBLIC ${catkin_INCLUDE_DIRS}
+                           ${CATKIN_DEVEL_PREFIX}/include)
+target_link_libraries(semantic_flow_nodelet PUBLIC sf_pipeline ${catkin_LIBRARIES})
+if(TCMALLOC_LIB)
+  target_link_libraries(semantic_flow_nodelet PUBLIC ${TCMALLOC_LIB})
+endif()
+add_dependencies(semantic_flow_nodelet ${PROJECT_NAME}_generate_messages_cpp ${PROJECT_NAME}_gencfg)
+
+add_executable(semantic_flow_node src/ros/flow_node.cpp)
+target_link_libraries(semantic_flow_node PRIVATE ${catkin_LIBRARIES})
+if(TCMALLOC_LIB)
+  target_link_libraries(semantic_flow_node PRIVATE ${TCMALLOC_LIB})
+endif()
+
+install(TARGETS semantic_flow_nodelet semantic_flow_node
+  ARCHIVE DESTINATION ${CATKIN_PACKAGE_LIB_DESTINATION}
+  LIBRARY DESTINATION ${CATKIN_PACKAGE_LIB_DESTINATION}
+  RUNTIME DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
+install(FILES nodelet_plugins.xml DESTINATION ${CATKIN_PACKAGE_SHARE_DESTINATION})
+
+if(CATKIN_ENABLE_TESTING)
+  find_package(rostest REQUIRED)
+  find_package(roslaunch REQUIRED)
+  file(GLOB SF_LAUNCH_FILES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/launch/*.launch)
+  foreach(launch ${SF_LAUNCH_FILES})
+    roslaunch_add_file_check(${launch})
+  endforeach()
+  file(GLOB SF_ROSTESTS CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/test/ros/*.test)
+  foreach(t ${SF_ROSTESTS})
+    get_filename_component(name ${t} NAME_WE)
+    set(src ${CMAKE_CURRENT_SOURCE_DIR}/test/ros/${name}.cpp)
+    if(EXISTS ${src})
+      add_rostest_gtest(${name} test/ros/${name}.test ${src})
+      target_link_libraries(${name} sf_synthetic sf_eval ${catkin_LIBRARIES})
+      target_include_directories(${name} PRIVATE ${CATKIN_DEVEL_PREFIX}/include)
+      add_dependencies(${name} semantic_flow_nodelet semantic_flow_node)
+    endif()
+  endforeach()
+endif()

@@ -114,13 +114,19 @@ FlowField densifyFlow(const cv::Mat& image1, const cv::Mat& image2, const FlowFi
   cv::Mat dense = options.method == InterpolationOptions::Method::kRic
                       ? ricInterpolate(bgr1, bgr2, m, options)
                       : epicInterpolate(bgr1, toSparse(m, sparse.flow.size()), options.epic).flow;
-  if (options.variational_refinement) {
-    auto refine = cv::VariationalRefinement::create();
-    refine->setFixedPointIterations(options.fixed_point_iterations);
-    refine->setSorIterations(options.sor_iterations);
-    refine->calc(toGrey(image1), toGrey(image2), dense);
-  }
+  if (options.variational_refinement) refineFlowVariational(image1, image2, dense, options);
   return FlowField::dense(dense);
+}
+
+void refineFlowVariational(const cv::Mat& image1, const cv::Mat& image2, cv::Mat& flow,
+                           const InterpolationOptions& options) {
+  if (flow.type() != CV_32FC2 || image1.size() != flow.size() || image2.size() != flow.size()) {
+    throw Error("refineFlowVariational: needs a CV_32FC2 flow of the images' size");
+  }
+  auto refine = cv::VariationalRefinement::create();
+  refine->setFixedPointIterations(options.fixed_point_iterations);
+  refine->setSorIterations(options.sor_iterations);
+  refine->calc(toGrey(image1), toGrey(image2), flow);
 }
 
 }  // namespace semantic_flow

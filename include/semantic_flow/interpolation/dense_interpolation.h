@@ -38,4 +38,9 @@ FlowField densifyFlow(const cv::Mat& image1, const cv::Mat& image2, const FlowFi
 
 constexpr int kMinInterpolationMatches = 3;
 
+// One step of variational refinement of a dense CV_32FC2 flow in place (OpenCV's
+// VariationalRefinement, EpicFlow's energy), with the options' iteration counts.
+void refineFlowVariational(const cv::Mat& image1, const cv::Mat& image2, cv::Mat& flow,
+                           const InterpolationOptions& options = InterpolationOptions());
+
 }  // namespace semantic_flow

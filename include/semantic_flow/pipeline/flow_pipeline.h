@@ -1,0 +1,130 @@
+#pragma once
+// The one entry point of semantic_flow: the nodelet, the sf_* tools and the tests all call
+// FlowPipeline. It takes two frames, the instance masks of the first and (optionally) the
+// intrinsics, and returns dense flow with per-pixel confidence and source, per-object epipolar
+// geometry (the background is object 0) and per-stage timings:
+//   1. features of both frames (the siamese network, or census as a classical baseline),
+//   2. top-K matching + the paper's cost aggregation + the 60 % confidence selection,
+//   3. the background: F from SIFT outside the masks, SGM over vz-ratios, extrapolation,
+//      slanted planes (background_flow.h),
+//   4. every instance: F from its confident matches, SGM along its epipolar lines, left-right
+//      check, or the network's matches as fallback (object_flow.h),
+//   5. EpicFlow interpolation of each object's holes from its own matches (so motion does not
+//      leak across the mask border), a global fill of what is left, and one variational step.
+#include <memory>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include <Eigen/Core>
+#include <opencv2/core.hpp>
+
+#include "semantic_flow/background/background_flow.h"
+#include "semantic_flow/flow_field.h"
+#include "semantic_flow/interpolation/dense_interpolation.h"
+#include "semantic_flow/matcher/cost_aggregation.h"
+#include "semantic_flow/matcher/feature_extractor.h"
+#include "semantic_flow/matcher/topk_matches.h"
+#include "semantic_flow/sgm/object_flow.h"
+
+namespace semantic_flow {
+
+enum class Descriptor { kNetwork, kCensus };
+
+struct PipelineOptions {
+  Descriptor descriptor = Descriptor::kNetwork;
+  std::string model_path;  // the network's weights (models/*.sfnet); required for kNetwork
+  FeaturePrecision precision = FeaturePrecision::kBFloat16;
+  // The pipeline runs at this scale of the input (masks nearest-neighbour, K scaled) and
+  // returns flow at the input size. 1 = the paper's full resolution.
+  double processing_scale = 1.0;
+  // Matching (paper section 3.3): K = 30 over a 400x200 window at 1242 px (scaled with width),
+  // 4 iterations of 5x5 aggregation, 60 % of the pixels confident.
+  TopKSearchOptions topk;
+  AggregationOptions aggregation;
+  double confident_fraction = 0.6;
+  // Masks: > 0 erodes, < 0 dilates every instance by that many pixels before use.
+  int mask_erosion_px = 0;
+  ObjectFlowOptions object;
+  BackgroundFlowOptions background;
+  InterpolationOptions interpolation;
+};
+
+// Where a pixel's flow came from (the `source` image).
+enum class FlowSource : uint8_t {
+  kNone = 0,
+  kBackgroundMatched = 1,   // SGM over vz-ratios, passed the left-right check
+  kBackgroundGeometry = 2,  // extrapolation / slanted planes
+  kObjectMatched = 3,       // SGM along the object's epipolar lines, passed the LR check
+  kObjectFallback = 4,      // the network's confident match (the object's F failed)
+  kInterpolated = 5,        // edge-aware interpolation
+};
+
+struct ObjectReport {
+  int instance_id = 0;  // 0 = background
+  std::string status;   // "ok", "fallback", "degenerate", "failed", "empty"
+  std::string status_text;
+  Eigen::Matrix3d F = Eigen::Matrix3d::Zero();  // x2^T F x1 = 0 at the input resolution
+  int inliers = 0;
+  int matches = 0;
+  double residual_px = 0;  // RMS epipolar distance of the inliers (input resolution)
+  Eigen::Vector2d epipole = Eigen::Vector2d::Zero();
+  bool epipole_at_infinity = true;
+  int pixels = 0;
+  double seconds = 0;
+};
+
+struct StageTimings {
+  double features = 0, matching = 0, background = 0, objects = 0, interpolation = 0, total = 0;
+};
+
+struct PipelineResult {
+  FlowField flow;      // CV_32FC2 at the input size; valid where defined (dense in practice)
+  cv::Mat confidence;  // CV_32F in [0, 1]: the aggregated matching probability of the best label
+  cv::Mat source;      // CV_8U FlowSource
+  std::vector<ObjectReport> objects;  // [0] = background, then the instances by id
+  StageTimings seconds;
+};
+
+struct FramePair {
+  cv::Mat image1, image2;  // 8-bit grey or BGR, same size
+  cv::Mat instances1;      // CV_16U (or CV_8U) ids of frame 1, 0 = background; may be empty
+  Eigen::Matrix3d K = Eigen::Matrix3d::Identity();
+  bool intrinsics_known = false;  // false: K is assumed from the image size
+};
+
+class FlowPipeline {
+ public:
+  // Loads the model (kNetwork); throws semantic_flow::Error on a missing/corrupt model or bad
+  // options.
+  explicit FlowPipeline(PipelineOptions options);
+  ~FlowPipeline();
+
+  // One pair. Throws semantic_flow::Error on bad input (sizes, types).
+  PipelineResult process(const FramePair& pair);
+
+  // Streaming use (the nodelet): each frame's features are computed once and kept for the next
+  // pair. Returns the flow from the previous frame to this one, or nothing for the first frame
+  // (and after reset()). `instances` are this frame's masks (used for the next pair).
+  std::optional<PipelineResult> push(const cv::Mat& image, const cv::Mat& instances,
+                                     const Eigen::Matrix3d& K, bool intrinsics_known);
+  void reset();
+
+  const PipelineOptions& options() const { return options_; }
+  void setOptions(const PipelineOptions& options);  // keeps the loaded model when unchanged
+
+ private:
+  struct Frame;
+  std::shared_ptr<const Frame> prepare(const cv::Mat& image, const cv::Mat& instances,
+                                       const Eigen::Matrix3d& K, bool intrinsics_known,
+                                       double* feature_seconds) const;
+  PipelineResult run(const Frame& a, const Frame& b, double feature_seconds) const;
+
+  PipelineOptions options_;
+  std::unique_ptr<FeatureExtractor> extractor_;
+  std::shared_ptr<const Frame> previous_;
+};
+
+const char* toString(FlowSource s);
+
+}  // namespace semantic_flow

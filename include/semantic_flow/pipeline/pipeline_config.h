@@ -1,0 +1,21 @@
+#pragma once
+// The pipeline's knobs as command-line options, shared by every tool that runs the pipeline
+// (sf_run, benchmarks), and the location of the committed model.
+#include <string>
+
+#include "semantic_flow/io/cli_args.h"
+#include "semantic_flow/pipeline/flow_pipeline.h"
+
+namespace semantic_flow {
+
+// models/ of the source tree (compiled in), where the trained matcher is committed.
+std::string defaultModelPath();
+
+// Declares --model, --descriptor, --precision, --scale, --top-k, --aggregation-iterations,
+// --aggregation-window, --confident-fraction, --p1, --p2, --ransac-threshold,
+// --mask-erosion, --superpixel-size, --extrapolation-samples.
+void addPipelineArguments(CliArgs& args);
+// Reads them back (defaults = the paper's). Throws semantic_flow::Error on bad values.
+PipelineOptions pipelineOptionsFromArguments(const CliArgs& args);
+
+}  // namespace semantic_flow

@@ -1,0 +1,379 @@
+#include "semantic_flow/pipeline/flow_pipeline.h"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <map>
+#include <set>
+
+#include <opencv2/imgproc.hpp>
+
+#include "semantic_flow/error.h"
+#include "semantic_flow/geometry/epipolar.h"
+#include "semantic_flow/geometry/epipolar_lines.h"
+#include "semantic_flow/interpolation/epic_interpolation.h"
+#include "semantic_flow/matcher/census_descriptor.h"
+#include "semantic_flow/matcher/confidence.h"
+
+namespace semantic_flow {
+
+namespace {
+
+using Clock = std::chrono::steady_clock;
+double since(Clock::time_point t0) {
+  return std::chrono::duration<double>(Clock::now() - t0).count();
+}
+
+cv::Mat toBgr8(const cv::Mat& image) {
+  cv::Mat img = image;
+  if (img.depth() == CV_16U) img.convertTo(img, CV_8U, 1.0 / 256.0);
+  if (img.depth() != CV_8U) throw Error("FlowPipeline: images must be 8- or 16-bit");
+  cv::Mat bgr;
+  switch (img.channels()) {
+    case 1:
+      cv::cvtColor(img, bgr, cv::COLOR_GRAY2BGR);
+      break;
+    case 3:
+      bgr = img;
+      break;
+    case 4:
+      cv::cvtColor(img, bgr, cv::COLOR_BGRA2BGR);
+      break;
+    default:
+      throw Error("FlowPipeline: images must have 1, 3 or 4 channels");
+  }
+  return bgr;
+}
+
+// F of the scaled images -> F of the input images: x_s = S x with S = diag(s, s, 1).
+Eigen::Matrix3d unscaleF(const Eigen::Matrix3d& F, double s) {
+  const Eigen::DiagonalMatrix<double, 3> S(s, s, 1.0);
+  Eigen::Matrix3d G = S * F * S;
+  const double n = G.norm();
+  return n > 0 ? Eigen::Matrix3d(G / n) : G;
+}
+
+void fillEpipole(const Eigen::Matrix3d& F, ObjectReport& rep) {
+  rep.epipole_at_infinity = true;
+  if (F.norm() < 1e-12) return;
+  const Eigen::Vector3d e2 = epipoles(F).e2;
+  const double xy = e2.head<2>().norm();
+  if (e2(2) * 1e6 >= xy) {
+    rep.epipole = e2.head<2>() / e2(2);
+    rep.epipole_at_infinity = false;
+  }
+}
+
+// Instance ids present in the mask (excluding 0), sorted.
+std::vector<int> instanceIds(const cv::Mat& ids) {
+  std::set<int> found;
+  for (int y = 0; y < ids.rows; ++y) {
+    const uint16_t* row = ids.ptr<uint16_t>(y);
+    for (int x = 0; x < ids.cols; ++x)
+      if (row[x]) found.insert(row[x]);
+  }
+  return {found.begin(), found.end()};
+}
+
+cv::Mat objectMask(const cv::Mat& ids, int id, int erosion_px) {
+  cv::Mat m = ids == id;
+  if (erosion_px != 0) {
+    const int k = 2 * std::abs(erosion_px) + 1;
+    const cv::Mat se = cv::getStructuringElement(cv::MORPH_ELLIPSE, cv::Size(k, k));
+    if (erosion_px > 0)
+      cv::erode(m, m, se);
+    else
+      cv::dilate(m, m, se);
+  }
+  return m;
+}
+
+// Fills the holes of `mask` in `flow` from the seeds of that mask only (EpicFlow on the mask's
+// bounding box), so an object's motion is interpolated from its own matches.
+void interpolateInside(const cv::Mat& image, const cv::Mat& mask, const FlowField& seeds,
+                       const EpicOptions& epic, FlowField& flow, cv::Mat& source) {
+  const cv::Rect roi = cv::boundingRect(mask);
+  if (roi.area() == 0) return;
+  cv::Mat seed_valid = seeds.valid(roi) & mask(roi);
+  if (cv::countNonZero(seed_valid) < kMinInterpolationMatches) return;
+  const FlowField crop(seeds.flow(roi).clone(), seed_valid);
+  const FlowField dense = epicInterpolate(image(roi).clone(), crop, epic);
+  for (int y = 0; y < roi.height; ++y) {
+    for (int x = 0; x < roi.width; ++x) {
+      if (!mask.at<uchar>(y + roi.y, x + roi.x) || seed_valid.at<uchar>(y, x)) continue;
+      flow.flow.at<cv::Vec2f>(y + roi.y, x + roi.x) = dense.flow.at<cv::Vec2f>(y, x);
+      flow.valid.at<uchar>(y + roi.y, x + roi.x) = 255;
+      source.at<uchar>(y + roi.y, x + roi.x) = static_cast<uchar>(FlowSource::kInterpolated);
+    }
+  }
+}
+
+}  // namespace
+
+struct FlowPipeline::Frame {
+  cv::Size input_size;
+  cv::Mat image;      // BGR at the processing scale
+  cv::Mat instances;  // CV_16U at the processing scale (empty = none)
+  Eigen::Matrix3d K;  // at the processing scale
+  bool intrinsics_known = false;
+  FeatureMap features;
+};
+
+const char* toString(FlowSource s) {
+  switch (s) {
+    case FlowSource::kNone:
+      return "none";
+    case FlowSource::kBackgroundMatched:
+      return "background_matched";
+    case FlowSource::kBackgroundGeometry:
+      return "background_geometry";
+    case FlowSource::kObjectMatched:
+      return "object_matched";
+    case FlowSource::kObjectFallback:
+      return "object_fallback";
+    case FlowSource::kInterpolated:
+      return "interpolated";
+  }
+  return "?";
+}
+
+FlowPipeline::FlowPipeline(PipelineOptions options) {
+  setOptions(options);
+}
+FlowPipeline::~FlowPipeline() = default;
+
+void FlowPipeline::setOptions(const PipelineOptions& options) {
+  if (!(options.processing_scale > 0.05 && options.processing_scale <= 1.0)) {
+    throw Error("FlowPipeline: processing_scale must be in (0.05, 1]");
+  }
+  if (!(options.confident_fraction > 0 && options.confident_fraction <= 1)) {
+    throw Error("FlowPipeline: confident_fraction must be in (0, 1]");
+  }
+  const bool reload = options.descriptor == Descriptor::kNetwork &&
+                      (!extractor_ || options.model_path != options_.model_path ||
+                       options.precision != options_.precision);
+  if (options.descriptor == Descriptor::kNetwork && options.model_path.empty()) {
+    throw Error("FlowPipeline: the network descriptor needs a model file (model_path)");
+  }
+  if (reload) {
+    FeatureExtractorOptions fo;
+    fo.precision = options.precision;
+    extractor_ = std::make_unique<FeatureExtractor>(options.model_path, fo);
+  }
+  if (options.descriptor == Descriptor::kCensus) extractor_.reset();
+  // Scale or descriptor changes invalidate the cached features.
+  if (options.processing_scale != options_.processing_scale ||
+      options.descriptor != options_.descriptor || reload) {
+    previous_.reset();
+  }
+  options_ = options;
+}
+
+void FlowPipeline::reset() {
+  previous_.reset();
+}
+
+std::shared_ptr<const FlowPipeline::Frame> FlowPipeline::prepare(const cv::Mat& image,
+                                                                 const cv::Mat& instances,
+                                                                 const Eigen::Matrix3d& K,
+                                                                 bool intrinsics_known,
+                                                                 double* feature_seconds) const {
+  if (image.empty()) throw Error("FlowPipeline: empty image");
+  auto f = std::make_shared<Frame>();
+  f->input_size = image.size();
+  const double s = options_.processing_scale;
+  const cv::Mat bgr = toBgr8(image);
+  if (s < 1.0) {
+    cv::resize(bgr, f->image, cv::Size(), s, s, cv::INTER_AREA);
+  } else {
+    f->image = bgr.clone();
+  }
+  if (!instances.empty()) {
+    if (instances.size() != image.size()) {
+      throw Error("FlowPipeline: instance mask size " + std::to_string(instances.cols) + "x" +
+                  std::to_string(instances.rows) + " differs from the image's");
+    }
+    if (instances.channels() != 1 || (instances.depth() != CV_16U && instances.depth() != CV_8U)) {
+      throw Error("FlowPipeline: instance masks must be single-channel 8- or 16-bit ids");
+    }
+    cv::Mat ids;
+    instances.convertTo(ids, CV_16U);
+    cv::resize(ids, f->instances, f->image.size(), 0, 0, cv::INTER_NEAREST);
+  }
+  f->intrinsics_known = intrinsics_known;
+  const Eigen::Matrix3d K_in = intrinsics_known ? K : assumedIntrinsics(image.size());
+  f->K = K_in;
+  f->K.row(0) *= s;
+  f->K.row(1) *= s;
+  // Pixel centres: x_s = s * x + (s - 1) / 2 for area resampling; the half-pixel shift is far
+  // below the matching precision and the inverse mapping below ignores it consistently.
+  const auto t0 = Clock::now();
+  if (options_.descriptor == Descriptor::kCensus) {
+    f->features = censusDescriptor(f->image);
+  } else {
+    f->features = extractor_->compute(f->image);
+  }
+  if (feature_seconds) *feature_seconds += since(t0);
+  return f;
+}
+
+PipelineResult FlowPipeline::process(const FramePair& pair) {
+  if (pair.image1.size() != pair.image2.size()) {
+    throw Error("FlowPipeline: the two images differ in size");
+  }
+  double feature_seconds = 0;
+  const auto a =
+      prepare(pair.image1, pair.instances1, pair.K, pair.intrinsics_known, &feature_seconds);
+  const auto b = prepare(pair.image2, cv::Mat(), pair.K, pair.intrinsics_known, &feature_seconds);
+  return run(*a, *b, feature_seconds);
+}
+
+std::optional<PipelineResult> FlowPipeline::push(const cv::Mat& image, const cv::Mat& instances,
+                                                 const Eigen::Matrix3d& K, bool intrinsics_known) {
+  double feature_seconds = 0;
+  auto frame = prepare(image, instances, K, intrinsics_known, &feature_seconds);
+  std::shared_ptr<const Frame> prev = previous_;
+  previous_ = frame;
+  if (!prev || prev->input_size != frame->input_size) return std::nullopt;
+  return run(*prev, *frame, feature_seconds);
+}
+
+PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_seconds) const {
+  const auto t_start = Clock::now();
+  const cv::Size size = a.image.size();
+  const double s = options_.processing_scale;
+  PipelineResult out;
+  out.seconds.features = feature_seconds;
+
+  // 2. Matching: top-K, aggregation, confident selection.
+  auto t0 = Clock::now();
+  AggregationOptions agg = options_.aggregation;
+  ObjectFlowOptions object_opts = options_.object;
+  BackgroundFlowOptions background_opts = options_.background;
+  if (options_.descriptor == Descriptor::kCensus) {
+    // Census scores live in [-1, 1] (1 - 2 Hamming / n), not in the network's logit units:
+    // a sharper softmax, and 256 cost units per score unit (8 per census bit of 63).
+    agg.temperature = 0.05f;
+    object_opts.cost.cost_per_score = 256.f;
+    background_opts.cost.cost_per_score = 256.f;
+  }
+  const TopKMatches topk =
+      fastTopK(a.features, b.features, SearchWindow::forImageWidth(size.width), options_.topk);
+  const TopKMatches aggregated = aggregateCosts(topk, agg);
+  cv::Mat confidence = bestScoreConfidence(aggregated);
+  const ConfidentMatches confident =
+      selectConfidentFraction(aggregated, confidence, options_.confident_fraction);
+  out.seconds.matching = since(t0);
+
+  // 3. Background.
+  const std::vector<int> ids = a.instances.empty() ? std::vector<int>() : instanceIds(a.instances);
+  std::vector<cv::Mat> masks;
+  cv::Mat foreground = cv::Mat::zeros(size, CV_8U);
+  for (int id : ids) {
+    masks.push_back(objectMask(a.instances, id, options_.mask_erosion_px));
+    foreground |= masks.back();
+  }
+  t0 = Clock::now();
+  const BackgroundFlowResult bg =
+      estimateBackgroundFlow(a.image, b.image, a.features, b.features, foreground, a.K,
+                             a.intrinsics_known, background_opts);
+  out.seconds.background = since(t0);
+
+  FlowField flow(cv::Mat(size, CV_32FC2, cv::Scalar(0, 0)), cv::Mat::zeros(size, CV_8U));
+  cv::Mat source = cv::Mat::zeros(size, CV_8U);
+  if (!bg.flow_dense.empty()) {
+    const cv::Mat bg_pixels = bg.flow_dense.valid & ~foreground;
+    bg.flow_dense.flow.copyTo(flow.flow, bg_pixels);
+    bg_pixels.copyTo(flow.valid, bg_pixels);
+    source.setTo(static_cast<uchar>(FlowSource::kBackgroundGeometry), bg_pixels);
+    if (!bg.flow_sgm.empty()) {
+      source.setTo(static_cast<uchar>(FlowSource::kBackgroundMatched),
+                   bg_pixels & bg.flow_sgm.valid);
+    }
+  }
+  ObjectReport bg_rep;
+  bg_rep.instance_id = 0;
+  bg_rep.status = bg.status == BackgroundStatus::kOk
+                      ? "ok"
+                      : (bg.status == BackgroundStatus::kDegenerate ? "degenerate" : "failed");
+  bg_rep.status_text = bg.status_text;
+  bg_rep.F = unscaleF(bg.F_used, s);
+  bg_rep.inliers = bg.fit.num_inliers;
+  bg_rep.matches = bg.fit.num_matches;
+  bg_rep.residual_px = bg.fit.inlier_rms_px / s;
+  bg_rep.pixels = size.area() - cv::countNonZero(foreground);
+  bg_rep.seconds = out.seconds.background;
+  fillEpipole(bg_rep.F, bg_rep);
+  out.objects.push_back(bg_rep);
+
+  // 4. Objects.
+  t0 = Clock::now();
+  for (size_t i = 0; i < ids.size(); ++i) {
+    const ObjectFlowResult r = estimateObjectFlow(a.features, b.features, masks[i],
+                                                  confident.matches, a.K, ids[i], object_opts);
+    const uchar src =
+        static_cast<uchar>(r.status == ObjectFlowStatus::kFallback ? FlowSource::kObjectFallback
+                                                                   : FlowSource::kObjectMatched);
+    const cv::Mat own = r.flow.valid & masks[i];
+    r.flow.flow.copyTo(flow.flow, own);
+    own.copyTo(flow.valid, own);
+    source.setTo(src, own);
+    ObjectReport rep;
+    rep.instance_id = ids[i];
+    rep.status = toString(r.status);
+    rep.status_text = r.status_text;
+    if (r.status == ObjectFlowStatus::kOk) rep.F = unscaleF(r.fit.F, s);
+    rep.inliers = r.fit.num_inliers;
+    rep.matches = r.fit.num_matches;
+    rep.residual_px = r.fit.inlier_rms_px / s;
+    rep.pixels = static_cast<int>(std::lround(r.pixels / (s * s)));
+    rep.seconds = r.seconds;
+    fillEpipole(rep.F, rep);
+    out.objects.push_back(rep);
+    // The paper: EpicFlow fills the object's holes.
+    interpolateInside(a.image, masks[i], r.flow, options_.interpolation.epic, flow, source);
+  }
+  out.seconds.objects = since(t0);
+
+  // 5. Whatever is still missing (background holes, objects without enough matches): a global
+  // EpicFlow fill from every pixel that has flow, then one variational step over the image.
+  t0 = Clock::now();
+  if (cv::countNonZero(flow.valid) < size.area()) {
+    FlowField seeds = flow;
+    if (cv::countNonZero(seeds.valid) < kMinInterpolationMatches) seeds = confident.matches;
+    if (cv::countNonZero(seeds.valid) >= kMinInterpolationMatches) {
+      InterpolationOptions fill = options_.interpolation;
+      fill.variational_refinement = false;
+      const FlowField dense = densifyFlow(a.image, b.image, seeds, fill);
+      const cv::Mat holes = ~flow.valid;
+      dense.flow.copyTo(flow.flow, holes);
+      source.setTo(static_cast<uchar>(FlowSource::kInterpolated), holes);
+      flow.valid.setTo(255);
+    }
+  }
+  if (options_.interpolation.variational_refinement &&
+      cv::countNonZero(flow.valid) == size.area()) {
+    refineFlowVariational(a.image, b.image, flow.flow, options_.interpolation);
+  }
+  out.seconds.interpolation = since(t0);
+
+  // Back to the input resolution.
+  cv::patchNaNs(confidence, 0.0);
+  if (agg.mode == AggregationMode::kRawScore)
+    cv::normalize(confidence, confidence, 0, 1, cv::NORM_MINMAX);
+  if (a.input_size != size) {
+    cv::resize(flow.flow, out.flow.flow, a.input_size, 0, 0, cv::INTER_LINEAR);
+    out.flow.flow *= 1.0 / s;
+    cv::resize(flow.valid, out.flow.valid, a.input_size, 0, 0, cv::INTER_NEAREST);
+    cv::resize(source, out.source, a.input_size, 0, 0, cv::INTER_NEAREST);
+    cv::resize(confidence, out.confidence, a.input_size, 0, 0, cv::INTER_LINEAR);
+  } else {
+    out.flow = flow;
+    out.source = source;
+    out.confidence = confidence;
+  }
+  out.seconds.total = feature_seconds + since(t_start);
+  return out;
+}
+
+}  // namespace semantic_flow

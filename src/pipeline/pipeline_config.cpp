@@ -1,0 +1,87 @@
+#include "semantic_flow/pipeline/pipeline_config.h"
+
+#include <filesystem>
+
+#include "semantic_flow/error.h"
+
+#ifndef SF_MODEL_DIR
+#define SF_MODEL_DIR "models"
+#endif
+
+namespace semantic_flow {
+
+std::string defaultModelPath() {
+  return std::string(SF_MODEL_DIR) + "/matcher.sfnet";
+}
+
+void addPipelineArguments(CliArgs& args) {
+  const PipelineOptions d;
+  args.option("model", "FILE", "matcher weights (default: the committed models/matcher.sfnet)",
+              false, defaultModelPath())
+      .option("descriptor", "network|census", "matching features", false, "network")
+      .option("precision", "fp32|bf16", "network precision", false, "bf16")
+      .option("scale", "S", "processing scale of the input (1 = full resolution)", false,
+              std::to_string(d.processing_scale))
+      .option("top-k", "K", "candidates per pixel (paper: 30)", false, std::to_string(d.topk.k))
+      .option("aggregation-iterations", "N", "cost aggregation iterations (paper: 4)", false,
+              std::to_string(d.aggregation.iterations))
+      .option("aggregation-window", "W", "cost aggregation window (paper: 5)", false,
+              std::to_string(d.aggregation.window))
+      .option("confident-fraction", "F", "share of confident pixels (paper: 0.6)", false,
+              std::to_string(d.confident_fraction))
+      .option("p1", "P1", "SGM small-step penalty (paper: 32)", false,
+              std::to_string(d.object.sgm.p1))
+      .option("p2", "P2", "SGM jump penalty (paper: 256)", false, std::to_string(d.object.sgm.p2))
+      .option("ransac-threshold", "PX", "RANSAC inlier distance to the epipolar line", false,
+              std::to_string(d.object.fundamental.inlier_threshold_px))
+      .option("mask-erosion", "PX", "erode (>0) / dilate (<0) instance masks", false,
+              std::to_string(d.mask_erosion_px))
+      .option("superpixel-size", "PX", "slanted-plane superpixel size", false,
+              std::to_string(d.background.planes.superpixel_size))
+      .option("extrapolation-samples", "N", "vz-ratio samples towards the epipole (paper: 50)",
+              false, std::to_string(d.background.extrapolation_samples));
+}
+
+PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
+  PipelineOptions o;
+  const std::string descriptor = args.get("descriptor");
+  if (descriptor == "network") {
+    o.descriptor = Descriptor::kNetwork;
+    o.model_path = args.get("model");
+    if (!std::filesystem::exists(o.model_path)) {
+      throw Error("model file '" + o.model_path +
+                  "' not found (train one with sf_train, or use --descriptor census)");
+    }
+  } else if (descriptor == "census") {
+    o.descriptor = Descriptor::kCensus;
+  } else {
+    throw Error("--descriptor must be network or census (got '" + descriptor + "')");
+  }
+  o.precision = parseFeaturePrecision(args.get("precision"));
+  o.processing_scale = args.getDouble("scale");
+  o.topk.k = args.getInt("top-k");
+  o.topk.coarse_k = std::max(o.topk.coarse_k, o.topk.k);
+  o.aggregation.iterations = args.getInt("aggregation-iterations");
+  o.aggregation.window = args.getInt("aggregation-window");
+  o.confident_fraction = args.getDouble("confident-fraction");
+  for (SgmParams* sgm : {&o.object.sgm, &o.background.sgm}) {
+    sgm->p1 = args.getInt("p1");
+    sgm->p2 = args.getInt("p2");
+  }
+  o.object.fundamental.inlier_threshold_px = args.getDouble("ransac-threshold");
+  o.background.fundamental.inlier_threshold_px = args.getDouble("ransac-threshold");
+  o.object.cost.aggregation_iterations = o.aggregation.iterations;
+  o.object.cost.aggregation_window = o.aggregation.window;
+  o.background.cost.aggregation_iterations = o.aggregation.iterations;
+  o.background.cost.aggregation_window = o.aggregation.window;
+  o.mask_erosion_px = args.getInt("mask-erosion");
+  o.background.planes.superpixel_size = args.getInt("superpixel-size");
+  o.background.extrapolation_samples = args.getInt("extrapolation-samples");
+  if (o.topk.k < 1 || o.aggregation.window < 1 || o.aggregation.window % 2 == 0) {
+    throw Error("--top-k must be >= 1 and --aggregation-window odd and >= 1");
+  }
+  if (o.object.sgm.p1 < 0 || o.object.sgm.p2 < o.object.sgm.p1) throw Error("need 0 <= P1 <= P2");
+  return o;
+}
+
+}  // namespace semantic_flow

@@ -1,0 +1,125 @@
+// sf_run: the semantic_flow pipeline on every pair of a KITTI-layout folder.
+// For each image_2/<id>_10.png, <id>_11.png writes OUT/<id>_10.png (KITTI flow PNG, dense),
+// OUT/<id>_10_color.png (Middlebury wheel) and OUT/<id>_10.json (per-object F, status, inliers,
+// epipole, per-stage seconds). Masks come from instance/ (or obj_map/) when present, K from
+// calib/ when present (otherwise K is assumed from the image size).
+#include <chrono>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <iostream>
+#include <string>
+
+#include <nlohmann/json.hpp>
+#include <opencv2/imgcodecs.hpp>
+
+#include "semantic_flow/error.h"
+#include "semantic_flow/eval/flow_visualization.h"
+#include "semantic_flow/io/calib_io.h"
+#include "semantic_flow/io/cli_args.h"
+#include "semantic_flow/io/flow_io.h"
+#include "semantic_flow/io/kitti_layout.h"
+#include "semantic_flow/io/mask_io.h"
+#include "semantic_flow/pipeline/flow_pipeline.h"
+#include "semantic_flow/pipeline/pipeline_config.h"
+
+namespace sf = semantic_flow;
+namespace fs = std::filesystem;
+
+namespace {
+
+nlohmann::json reportJson(const sf::PipelineResult& r) {
+  nlohmann::json j;
+  j["seconds"] = {{"features", r.seconds.features},           {"matching", r.seconds.matching},
+                  {"background", r.seconds.background},       {"objects", r.seconds.objects},
+                  {"interpolation", r.seconds.interpolation}, {"total", r.seconds.total}};
+  for (const auto& o : r.objects) {
+    nlohmann::json e;
+    e["instance_id"] = o.instance_id;
+    e["status"] = o.status;
+    e["status_text"] = o.status_text;
+    std::vector<double> F(9);
+    for (int i = 0; i < 9; ++i) F[i] = o.F(i / 3, i % 3);
+    e["F"] = F;
+    e["inliers"] = o.inliers;
+    e["matches"] = o.matches;
+    e["residual_px"] = o.residual_px;
+    e["pixels"] = o.pixels;
+    e["seconds"] = o.seconds;
+    if (o.epipole_at_infinity) {
+      e["epipole"] = nullptr;
+    } else {
+      e["epipole"] = {o.epipole.x(), o.epipole.y()};
+    }
+    j["objects"].push_back(e);
+  }
+  return j;
+}
+
+cv::Mat readMasks(const sf::KittiPair& p, const std::string& mode) {
+  if (mode == "none") return cv::Mat();
+  if (mode == "instance") return p.instance.empty() ? cv::Mat() : sf::readInstanceMask(p.instance);
+  if (mode == "obj_map") return p.obj_map.empty() ? cv::Mat() : sf::readInstanceMask(p.obj_map);
+  throw sf::Error("--masks must be instance, obj_map or none (got '" + mode + "')");
+}
+
+int run(int argc, char** argv) {
+  sf::CliArgs args("sf_run", "semantic_flow on every pair of a KITTI-layout folder");
+  args.option("input", "SET_DIR", "KITTI-layout folder (image_2/<id>_10.png, <id>_11.png)", true)
+      .option("output", "OUT_DIR", "where the flow PNGs, colour images and JSON reports go", true)
+      .option("masks", "instance|obj_map|none", "instance masks to use (when the folder has them)",
+              false, "instance");
+  sf::addPipelineArguments(args);
+  if (!args.parse(argc, argv)) return 0;
+  sf::PipelineOptions options = sf::pipelineOptionsFromArguments(args);
+  const std::string mode = args.get("masks");
+  const auto pairs = sf::listKittiPairs(args.get("input"));
+  fs::create_directories(args.get("output"));
+  sf::FlowPipeline pipeline(options);
+  double total = 0;
+  int done = 0;
+  for (const auto& p : pairs) {
+    sf::FramePair in;
+    in.image1 = cv::imread(p.image1, cv::IMREAD_COLOR);
+    in.image2 = cv::imread(p.image2, cv::IMREAD_COLOR);
+    if (in.image1.empty() || in.image2.empty())
+      throw sf::Error("cannot read the images of pair " + p.id);
+    in.instances1 = readMasks(p, mode);
+    if (!p.calib.empty()) {
+      in.K = sf::readIntrinsics(p.calib);
+      in.intrinsics_known = true;
+    }
+    const sf::PipelineResult r = pipeline.process(in);
+    const fs::path out = fs::path(args.get("output")) / (p.id + "_10");
+    sf::writeKittiFlow(out.string() + ".png", r.flow);
+    cv::imwrite(out.string() + "_color.png", sf::flowToColor(r.flow));
+    std::ofstream(out.string() + ".json") << reportJson(r).dump(2) << "\n";
+    int ok = 0, fallback = 0;
+    for (size_t i = 1; i < r.objects.size(); ++i) {
+      ok += r.objects[i].status == "ok";
+      fallback += r.objects[i].status == "fallback";
+    }
+    std::printf(
+        "%s  %.2f s (features %.2f, matching %.2f, background %.2f, objects %.2f, "
+        "interpolation %.2f)  background %s  objects %d ok / %d fallback\n",
+        p.id.c_str(), r.seconds.total, r.seconds.features, r.seconds.matching, r.seconds.background,
+        r.seconds.objects, r.seconds.interpolation, r.objects[0].status.c_str(), ok, fallback);
+    std::fflush(stdout);
+    total += r.seconds.total;
+    ++done;
+  }
+  std::printf("sf_run: %d pairs, %.2f s per pair -> %s\n", done, done ? total / done : 0.0,
+              args.get("output").c_str());
+  return 0;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  try {
+    return run(argc, argv);
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "sf_run: %s\n", e.what());
+    return 1;
+  }
+}
