@@ -97,6 +97,9 @@ sf_stage(interpolation)
 sf_stage(matcher io geometry ${TORCH_LIBRARIES})
 sf_stage(background geometry sgm matcher interpolation)
 sf_stage(pipeline io geometry matcher sgm background interpolation)
+if(TARGET sf_pipeline)
+  target_compile_definitions(sf_pipeline PRIVATE SF_MODEL_DIR="${CMAKE_CURRENT_SOURCE_DIR}/models")
+endif()
 
 function(sf_link_executable target)
   foreach(dep ${ARGN})
@@ -136,6 +139,8 @@ sf_tool(sf_eval eval)
 sf_tool(sf_baseline eval)
 sf_tool(sf_train matcher)
 sf_tool(sf_match_bench matcher eval)
+sf_tool(sf_background_bench background eval synthetic io)
+sf_tool(sf_run pipeline eval)
 
 # ---------------------------------------------------------------- unit tests (gtest, no ROS)
 # test/unit/test_<stage>_<what>.cpp links sf_<stage> (and what it builds on).
