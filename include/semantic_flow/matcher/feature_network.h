@@ -1,0 +1,82 @@
+#pragma once
+// The paper's siamese feature network (Bai et al. 2016, Sec. 3.1): 9 convolutions 3x3, stride 1,
+// no pooling, each followed by batch norm and ReLU; channels 3->32->32->64->64->64->128->128->
+// 128->128 (618,336 weights), a 19x19 receptive field and a 128-d feature per pixel. Both
+// branches share this module; the product layer on top is a plain dot product.
+//
+// The module uses *valid* convolutions: a 19x19 input gives one feature vector, a 19x(19+R)
+// strip gives 1x(R+1). Full images are padded by 9 px on each side before the forward pass
+// (see FeatureExtractor), so the output has the image's size.
+//
+// Model files ("SFNET 1"): a magic line, one JSON header line (architecture, channels, the
+// last-ReLU flag, the input normalisation, the tensor list, a checksum and free-form training
+// information), then the tensors as little-endian float32. Loading checks all of it and throws
+// semantic_flow::Error naming the file and the problem, so a missing, truncated, corrupt or
+// incompatible file never gives silently wrong features.
+#include <string>
+#include <vector>
+
+#include <torch/torch.h>
+#include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
+
+namespace semantic_flow {
+
+struct FeatureNetworkConfig {
+  // Channel counts, input first: 9 convolutions for the paper's 10 entries.
+  std::vector<int> channels{3, 32, 32, 64, 64, 64, 128, 128, 128, 128};
+  // Luo et al. (2016) drop the last ReLU so features can take negative values; the paper keeps
+  // "BN + ReLU after each convolution". Measured in the README's model card.
+  bool last_relu = true;
+
+  int layers() const { return static_cast<int>(channels.size()) - 1; }
+  int featureDim() const { return channels.back(); }
+  // Each valid 3x3 convolution trims one pixel per side.
+  int receptiveField() const { return 2 * layers() + 1; }
+  int halfWindow() const { return layers(); }
+  // Number of convolution weights (the networks's size as the paper counts it).
+  int64_t weightCount() const;
+  void validate() const;  // throws Error when the configuration is unusable
+  nlohmann::json toJson() const;
+  static FeatureNetworkConfig fromJson(const nlohmann::json& j);
+};
+
+class FeatureNetworkImpl : public torch::nn::Module {
+ public:
+  explicit FeatureNetworkImpl(const FeatureNetworkConfig& config);
+  // x: N x 3 x H x W (normalised, see normaliseImage); returns N x D x (H-2L) x (W-2L).
+  torch::Tensor forward(torch::Tensor x);
+  const FeatureNetworkConfig& config() const { return config_; }
+  const std::vector<torch::nn::Conv2d>& convs() const { return convs_; }
+  const std::vector<torch::nn::BatchNorm2d>& norms() const { return norms_; }
+
+ private:
+  FeatureNetworkConfig config_;
+  std::vector<torch::nn::Conv2d> convs_;
+  std::vector<torch::nn::BatchNorm2d> norms_;
+};
+TORCH_MODULE(FeatureNetwork);
+
+// Input normalisation, stored in the model file as "per-image-standardise-bgr": the 8-bit BGR
+// image (grey images are replicated to 3 channels) minus its mean over all pixels and channels,
+// divided by its standard deviation. Per image, so exposure changes between frames and datasets
+// do not shift the features.
+struct ImageNormalisation {
+  float mean = 0.f;
+  float inv_std = 1.f;
+  static ImageNormalisation of(const cv::Mat& bgr8);
+};
+// Converts an image to 3-channel 8-bit BGR (accepts CV_8UC1/3/4 and 16-bit, rescaled).
+cv::Mat toBgr8(const cv::Mat& image);
+// 1 x 3 x H x W float tensor of the normalised image (unpadded).
+torch::Tensor imageToTensor(const cv::Mat& image);
+
+// Saves weights, batch-norm statistics and the header; `info` is free-form training metadata
+// (data, iterations, validation figures) kept in the header. Writes atomically (temp + rename).
+void saveFeatureNetwork(const std::string& path, FeatureNetwork& net,
+                        const nlohmann::json& info = nlohmann::json::object());
+// Loads a model file; throws semantic_flow::Error on a missing, corrupt or incompatible file.
+// `info`, when given, receives the header's training metadata.
+FeatureNetwork loadFeatureNetwork(const std::string& path, nlohmann::json* info = nullptr);
+
+}  // namespace semantic_flow

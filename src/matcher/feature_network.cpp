@@ -1,0 +1,251 @@
+#include "semantic_flow/matcher/feature_network.h"
+
+#include <cstdio>
+#include <cstring>
+#include <fstream>
+#include <sstream>
+
+#include <opencv2/imgproc.hpp>
+
+#include "semantic_flow/error.h"
+
+namespace semantic_flow {
+namespace {
+
+constexpr const char* kMagic = "SFNET 1";
+constexpr const char* kArchitecture = "siamese-conv3x3-bn-relu-valid";
+constexpr const char* kNormalisation = "per-image-standardise-bgr";
+
+// The float tensors that make up a model, in a fixed order (parameters, then batch-norm
+// statistics). num_batches_tracked is training bookkeeping and not stored.
+std::vector<std::pair<std::string, torch::Tensor>> modelTensors(FeatureNetwork& net) {
+  std::vector<std::pair<std::string, torch::Tensor>> out;
+  for (const auto& p : net->named_parameters()) out.emplace_back(p.key(), p.value());
+  for (const auto& b : net->named_buffers()) {
+    if (b.value().scalar_type() == torch::kFloat) out.emplace_back(b.key(), b.value());
+  }
+  return out;
+}
+
+uint64_t fnv1a(const char* data, size_t n, uint64_t h = 1469598103934665603ull) {
+  for (size_t i = 0; i < n; ++i) {
+    h ^= static_cast<unsigned char>(data[i]);
+    h *= 1099511628211ull;
+  }
+  return h;
+}
+
+std::string hex64(uint64_t v) {
+  char buf[17];
+  std::snprintf(buf, sizeof buf, "%016llx", static_cast<unsigned long long>(v));
+  return buf;
+}
+
+}  // namespace
+
+int64_t FeatureNetworkConfig::weightCount() const {
+  int64_t n = 0;
+  for (int i = 0; i < layers(); ++i) n += int64_t{9} * channels[i] * channels[i + 1];
+  return n;
+}
+
+void FeatureNetworkConfig::validate() const {
+  if (channels.size() < 2) throw Error("feature network: needs at least one convolution");
+  for (int c : channels) {
+    if (c <= 0 || c > 4096)
+      throw Error("feature network: invalid channel count " + std::to_string(c));
+  }
+  if (channels.front() != 3) throw Error("feature network: the input must have 3 channels");
+}
+
+nlohmann::json FeatureNetworkConfig::toJson() const {
+  return {
+      {"architecture", kArchitecture},   {"channels", channels},
+      {"last_relu", last_relu},          {"kernel", 3},
+      {"normalisation", kNormalisation}, {"input_padding", "zero, receptive_field/2 px per side"}};
+}
+
+FeatureNetworkConfig FeatureNetworkConfig::fromJson(const nlohmann::json& j) {
+  if (j.value("architecture", "") != kArchitecture) {
+    throw Error("unsupported architecture '" + j.value("architecture", "") + "' (expected " +
+                kArchitecture + ")");
+  }
+  if (j.value("normalisation", "") != kNormalisation) {
+    throw Error("unsupported input normalisation '" + j.value("normalisation", "") + "'");
+  }
+  if (j.value("kernel", 0) != 3) throw Error("unsupported kernel size");
+  FeatureNetworkConfig c;
+  c.channels = j.at("channels").get<std::vector<int>>();
+  c.last_relu = j.at("last_relu").get<bool>();
+  c.validate();
+  return c;
+}
+
+FeatureNetworkImpl::FeatureNetworkImpl(const FeatureNetworkConfig& config) : config_(config) {
+  config_.validate();
+  for (int i = 0; i < config_.layers(); ++i) {
+    // No conv bias: the batch norm that follows has its own shift.
+    convs_.push_back(register_module(
+        "conv" + std::to_string(i),
+        torch::nn::Conv2d(torch::nn::Conv2dOptions(config_.channels[i], config_.channels[i + 1], 3)
+                              .bias(false))));
+    norms_.push_back(
+        register_module("bn" + std::to_string(i), torch::nn::BatchNorm2d(config_.channels[i + 1])));
+  }
+}
+
+torch::Tensor FeatureNetworkImpl::forward(torch::Tensor x) {
+  const int n = config_.layers();
+  for (int i = 0; i < n; ++i) {
+    x = norms_[i]->forward(convs_[i]->forward(x));
+    if (i + 1 < n || config_.last_relu) x = torch::relu(x);
+  }
+  return x;
+}
+
+cv::Mat toBgr8(const cv::Mat& image) {
+  if (image.empty()) throw Error("feature network: empty image");
+  cv::Mat img8;
+  if (image.depth() == CV_8U) {
+    img8 = image;
+  } else if (image.depth() == CV_16U) {
+    image.convertTo(img8, CV_8U, 1.0 / 257.0);
+  } else {
+    throw Error("feature network: unsupported image depth (need 8 or 16 bit)");
+  }
+  cv::Mat bgr;
+  switch (img8.channels()) {
+    case 1:
+      cv::cvtColor(img8, bgr, cv::COLOR_GRAY2BGR);
+      break;
+    case 3:
+      bgr = img8;
+      break;
+    case 4:
+      cv::cvtColor(img8, bgr, cv::COLOR_BGRA2BGR);
+      break;
+    default:
+      throw Error("feature network: unsupported channel count");
+  }
+  return bgr;
+}
+
+ImageNormalisation ImageNormalisation::of(const cv::Mat& bgr8) {
+  cv::Scalar mean, stddev;
+  cv::meanStdDev(bgr8.reshape(1), mean, stddev);
+  ImageNormalisation n;
+  n.mean = static_cast<float>(mean[0]);
+  // A flat image would divide by zero; its features are meaningless anyway, keep them finite.
+  n.inv_std = 1.f / std::max(static_cast<float>(stddev[0]), 1.f);
+  return n;
+}
+
+torch::Tensor imageToTensor(const cv::Mat& image) {
+  const cv::Mat bgr = toBgr8(image);
+  const ImageNormalisation norm = ImageNormalisation::of(bgr);
+  const int h = bgr.rows, w = bgr.cols;
+  torch::Tensor t = torch::empty({1, 3, h, w}, torch::kFloat);
+  float* dst = t.data_ptr<float>();
+  for (int y = 0; y < h; ++y) {
+    const uint8_t* row = bgr.ptr<uint8_t>(y);
+    for (int x = 0; x < w; ++x) {
+      for (int c = 0; c < 3; ++c) {
+        dst[(int64_t{c} * h + y) * w + x] = (row[3 * x + c] - norm.mean) * norm.inv_std;
+      }
+    }
+  }
+  return t;
+}
+
+void saveFeatureNetwork(const std::string& path, FeatureNetwork& net, const nlohmann::json& info) {
+  torch::NoGradGuard no_grad;
+  nlohmann::json header = net->config().toJson();
+  header["info"] = info;
+  std::string data;
+  nlohmann::json list = nlohmann::json::array();
+  for (auto& [name, t] : modelTensors(net)) {
+    const torch::Tensor c = t.detach().to(torch::kFloat).contiguous();
+    list.push_back({{"name", name}, {"shape", c.sizes().vec()}});
+    data.append(reinterpret_cast<const char*>(c.data_ptr<float>()), c.numel() * sizeof(float));
+  }
+  header["tensors"] = list;
+  header["data_bytes"] = data.size();
+  header["checksum_fnv1a64"] = hex64(fnv1a(data.data(), data.size()));
+
+  const std::string tmp = path + ".tmp";
+  {
+    std::ofstream out(tmp, std::ios::binary | std::ios::trunc);
+    if (!out) throw Error("cannot write model file " + tmp);
+    out << kMagic << '\n' << header.dump() << '\n';
+    out.write(data.data(), static_cast<std::streamsize>(data.size()));
+    if (!out.flush()) throw Error("failed writing model file " + tmp);
+  }
+  if (std::rename(tmp.c_str(), path.c_str()) != 0) {
+    throw Error("cannot rename " + tmp + " to " + path + ": " + std::strerror(errno));
+  }
+}
+
+FeatureNetwork loadFeatureNetwork(const std::string& path, nlohmann::json* info) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) throw Error("model file " + path + " does not exist or cannot be read");
+  const auto fail = [&](const std::string& why) {
+    return Error("model file " + path + ": " + why);
+  };
+  std::string magic;
+  if (!std::getline(in, magic) || magic != kMagic) {
+    throw fail("not a semantic_flow feature network (bad magic; expected '" + std::string(kMagic) +
+               "')");
+  }
+  std::string header_line;
+  if (!std::getline(in, header_line)) throw fail("truncated header");
+  nlohmann::json header;
+  try {
+    header = nlohmann::json::parse(header_line);
+  } catch (const std::exception& e) {
+    throw fail(std::string("corrupt header: ") + e.what());
+  }
+  FeatureNetworkConfig config;
+  try {
+    config = FeatureNetworkConfig::fromJson(header);
+  } catch (const Error& e) {
+    throw fail(std::string("incompatible network: ") + e.what());
+  } catch (const std::exception& e) {
+    throw fail(std::string("incomplete header: ") + e.what());
+  }
+  std::string data((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+  const size_t expected = header.value("data_bytes", size_t{0});
+  if (data.size() != expected) {
+    throw fail("truncated or padded: " + std::to_string(data.size()) + " data bytes, header says " +
+               std::to_string(expected));
+  }
+  if (header.value("checksum_fnv1a64", "") != hex64(fnv1a(data.data(), data.size()))) {
+    throw fail("checksum mismatch (corrupt data)");
+  }
+
+  FeatureNetwork net(config);
+  auto tensors = modelTensors(net);
+  const auto& list = header.at("tensors");
+  if (list.size() != tensors.size()) {
+    throw fail("incompatible: " + std::to_string(list.size()) + " tensors, the network has " +
+               std::to_string(tensors.size()));
+  }
+  torch::NoGradGuard no_grad;
+  size_t offset = 0;
+  for (size_t i = 0; i < tensors.size(); ++i) {
+    auto& [name, t] = tensors[i];
+    if (list[i].value("name", "") != name ||
+        list[i].at("shape").get<std::vector<int64_t>>() != t.sizes().vec()) {
+      throw fail("incompatible: tensor " + std::to_string(i) + " is '" + list[i].value("name", "") +
+                 "', expected '" + name + "' of the right shape");
+    }
+    const size_t bytes = t.numel() * sizeof(float);
+    std::memcpy(t.data_ptr<float>(), data.data() + offset, bytes);
+    offset += bytes;
+    if (!torch::isfinite(t).all().item<bool>()) throw fail("non-finite values in " + name);
+  }
+  if (info) *info = header.value("info", nlohmann::json::object());
+  net->eval();
+  return net;
+}
+
+}  // namespace semantic_flow
