@@ -460,7 +460,7 @@ RenderedFrame FrameRenderer::render(const RenderSettings& settings) const {
         rad[x] = cv::Vec3f(s.radiance.x(), s.radiance.y(), s.radiance.z());
         obj[x] = static_cast<int16_t>(s.hit.object);
         dep[x] = s.hit.t;
-        spec[x] = s.mirror > 0.12f ? 255 : 0;
+        spec[x] = s.mirror > 0.08f ? 255 : 0;
         pr[x] = s.hit.primitive;
         li[x] = s.lit ? 1 : 0;
       }

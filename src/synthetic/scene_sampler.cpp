@@ -781,23 +781,25 @@ class SceneBuilder {
     const Street& s = street_;
     const double ego_v = speeds_.empty() ? 1.0 : drive_length_ / speeds_.size();
     const float reach = static_cast<float>(drive_length_) + 90.f;
-    // Ahead, same direction (KITTI's most common moving car).
+    // Ahead, same direction (KITTI's most common moving car): often one close in the ego lane.
     for (float lx : s.fwd_lanes) {
-      const int n = rng_.integer(0, 1 + static_cast<int>(drive_length_ / 60.0));
+      const bool ego_lane = std::abs(lx - ego_lane_x_) < 0.5f * s.lane_w;
+      int n = rng_.integer(0, 1 + static_cast<int>(drive_length_ / 60.0));
+      if (ego_lane && rng_.chance(0.6)) ++n;
       for (int i = 0; i < n; ++i) {
         const double v = std::max(0.0, ego_v + 0.25 * rng_.normal());
-        place(drive(lx + 0.2 * rng_.normal(), uni(6.0, 60.0 + drive_length_), 0.02 * rng_.normal(),
-                    v, 0.0),
+        const double z = i == 0 ? uni(5.0, 35.0) : uni(6.0, 70.0 + drive_length_);
+        place(drive(lx + 0.2 * rng_.normal(), z, 0.02 * rng_.normal(), v, 0.0),
               ObjectState::kMoving);
       }
     }
-    // Oncoming.
+    // Oncoming: close ones pass at the left image edge with large flows.
     for (float lx : s.back_lanes) {
-      const int n = rng_.integer(0, 2 + static_cast<int>(drive_length_ / 30.0));
+      const int n = rng_.integer(1, 3 + static_cast<int>(drive_length_ / 30.0));
       for (int i = 0; i < n; ++i) {
         const double v = rng_.uniform(0.4, 2.0);
-        place(drive(lx + 0.2 * rng_.normal(), uni(3.0, reach + frames_ * v),
-                    kPi + 0.02 * rng_.normal(), v, 0.0),
+        const double z = i == 0 ? uni(4.0, 30.0) : uni(3.0, reach + frames_ * v);
+        place(drive(lx + 0.2 * rng_.normal(), z, kPi + 0.02 * rng_.normal(), v, 0.0),
               ObjectState::kMoving);
       }
     }

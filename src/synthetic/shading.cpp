@@ -230,7 +230,9 @@ SurfaceLook pavementLook(const SurfaceSample& s) {
     tiles = mix(m.color * 0.55f, m.color * t, tile) * dirt;
   }
   const float g = fbm2(x, z, 1.5f, 6, 0.6f, fp, m.seed + 3u);
-  const Vec3 grass = mix(Vec3(0.04f, 0.09f, 0.02f), Vec3(0.1f, 0.14f, 0.05f), clamp01(0.5f + g));
+  const float blades = fbm2(x, z, 0.04f, 3, 0.6f, fp, m.seed + 4u);
+  const Vec3 grass = mix(Vec3(0.04f, 0.09f, 0.02f), Vec3(0.1f, 0.14f, 0.05f), clamp01(0.5f + g)) *
+                     (1.f + 0.5f * blades);
   look.albedo = mix(grass, tiles, paved);
   return look;
 }
@@ -253,8 +255,9 @@ SurfaceLook curbLook(const SurfaceSample& s) {
 SurfaceLook grassLook(const SurfaceSample& s) {
   const Material& m = *s.material;
   const float g = fbm3(s.p.x(), s.p.y(), s.p.z(), 1.2f, 6, 0.6f, s.footprint, m.seed);
+  const float blades = fbm2(s.p.x(), s.p.z(), 0.04f, 3, 0.6f, s.footprint, m.seed + 1u);
   SurfaceLook look;
-  look.albedo = mix(m.color2, m.color, clamp01(0.5f + 1.2f * g));
+  look.albedo = mix(m.color2, m.color, clamp01(0.5f + 1.2f * g)) * (1.f + 0.5f * blades);
   return look;
 }
 
@@ -273,11 +276,16 @@ SurfaceLook barkLook(const SurfaceSample& s) {
 SurfaceLook foliageLook(const SurfaceSample& s) {
   const Material& m = *s.material;
   const float fp = s.footprint;
-  const float leaves = fbm3(s.p.x(), s.p.y(), s.p.z(), 0.35f, 5, 0.6f, fp, m.seed);
-  const float clumps = fbm3(s.p.x(), s.p.y(), s.p.z(), 1.5f, 2, 0.5f, fp, m.seed + 1u);
-  const float holes = smoothstepf(-0.25f, 0.15f, leaves + 0.4f * clumps);
+  const Vec3& p = s.p;
+  // Leaves (~10 cm), clusters of leaves (~0.5 m) and gaps into the dark inside of the crown.
+  const float leaves = fbm3(p.x(), p.y(), p.z(), 0.09f, 4, 0.65f, fp, m.seed);
+  const float clusters = fbm3(p.x(), p.y(), p.z(), 0.5f, 3, 0.55f, fp, m.seed + 1u);
+  const float gaps = smoothstepf(-0.45f, 0.05f, 0.6f * leaves + 0.8f * clusters);
+  const float hue =
+      clamp01(0.5f + 1.2f * fbm3(p.x(), p.y(), p.z(), 1.2f, 2, 0.5f, fp, m.seed + 2u));
+  const Vec3 leaf = mix(m.color2, m.color, hue) * (1.f + 1.1f * leaves);
   SurfaceLook look;
-  look.albedo = mix(m.color2 * 0.35f, mix(m.color2, m.color, clamp01(0.5f + leaves)), holes);
+  look.albedo = mix(m.color2 * 0.2f, leaf, gaps);
   return look;
 }
 
@@ -377,6 +385,8 @@ SurfaceLook carCabinLook(const SurfaceSample& s) {
     glass = filteredPulse(0.1f * H, 0.92f * H, h, fp) * filteredPulse(0.08f, W - 0.08f, x, fp);
   }
   look.albedo = mix(look.albedo, m.color2 * 0.05f, glass);
+  // Windscreens lean back ~50 deg, side windows ~20 deg.
+  look.tilt_up = glass * (std::abs(s.n.x()) > 0.5f ? 0.35f : 1.2f);
   look.reflectance = 0.05f + 0.3f * glass;
   look.fresnel = 0.25f + 0.55f * glass;
   look.shininess = 120.f;
@@ -497,22 +507,38 @@ Eigen::Vector3f skyRadiance(const Lighting& light, const Eigen::Vector3f& dir) {
 Eigen::Vector3f environmentRadiance(const Lighting& light, const Eigen::Vector3f& dir) {
   const float up = -dir.y();
   const float az = std::atan2(dir.x(), dir.z());
-  // A skyline of buildings around the horizon: blocky heights in azimuth.
-  const float block = std::floor(az * 9.f);
-  const float height = 0.04f + 0.3f * hashUnit(static_cast<int>(block), 0, 0, light.seed + 5u);
-  if (up > height) return skyRadiance(light, dir);
-  if (up < -0.02f) {  // the road and what stands on it
-    const float n = valueNoise2(az * 4.f, up * 10.f, light.seed + 6u);
-    return Vec3(0.12f, 0.12f, 0.12f) * (1.f + 0.4f * n);
+  // A skyline around the horizon: buildings a few degrees wide with rows of windows, and trees.
+  const uint32_t seed = light.seed + 5u;
+  const float a = az * 16.f;  // ~3.6 deg per block
+  const int block = static_cast<int>(std::floor(a + 0.5f * hashUnit(0, 0, 0, seed)));
+  const float kind = hashUnit(block, 2, 0, seed);
+  const float height = 0.03f + 0.4f * std::pow(hashUnit(block, 0, 0, seed), 1.5f);
+  if (up < -0.01f) {  // the street below the horizon: asphalt with streaks, darker near
+    const float n = valueNoise2(az * 30.f, 1.f / (0.02f - up), light.seed + 6u);
+    return Vec3(0.1f, 0.1f, 0.1f) * (1.f + 0.5f * n) * (1.f + 3.f * up);
   }
-  const float t = hashUnit(static_cast<int>(block), 1, 0, light.seed + 5u);
-  const float windows = 0.6f + 0.4f * valueNoise2(az * 60.f, up * 40.f, light.seed + 7u);
-  return (Vec3(0.35f, 0.33f, 0.3f) + Vec3(0.4f, 0.4f, 0.45f) * t) * windows;
+  if (kind < 0.25f) {  // a tree: dark green, ragged top
+    const float top = 0.5f * height + 0.08f * valueNoise2(az * 80.f, 0.f, seed + 9u);
+    if (up < top)
+      return Vec3(0.05f, 0.08f, 0.03f) * (1.f + 0.6f * valueNoise2(az * 200.f, up * 200.f, seed));
+    return skyRadiance(light, dir);
+  }
+  if (up > height) return skyRadiance(light, dir);
+  const float tone = hashUnit(block, 1, 0, seed);
+  const Vec3 wall = Vec3(0.25f, 0.24f, 0.22f) + Vec3(0.5f, 0.48f, 0.45f) * tone;
+  // Windows: rows in elevation, columns in azimuth; some reflect the sky, some are dark.
+  const float row = filteredPulseTrain(0.3f, 0.75f, up * 45.f, 0.05f);
+  const float col = filteredPulseTrain(0.2f, 0.7f, a * 8.f, 0.05f);
+  const float lit = hashUnit(static_cast<int>(std::floor(a * 8.f)),
+                             static_cast<int>(std::floor(up * 45.f)), 1, seed);
+  const Vec3 glass = lit > 0.6f ? light.sky_horizon * 0.6f : Vec3(0.04f, 0.045f, 0.05f);
+  return mix(wall, glass, row * col);
 }
 
 Eigen::Vector3f shadeSurface(const SurfaceLook& look, const SurfaceSample& s, const Lighting& light,
                              float sun_visibility) {
-  const Vec3& n = s.n_world;
+  const Vec3 n =
+      look.tilt_up > 0.f ? Vec3(s.n_world + Vec3(0.f, -look.tilt_up, 0.f)).normalized() : s.n_world;
   const float up = std::max(-n.y(), -1.f);  // 1 facing the sky, -1 facing the ground
   // Sky light from the upper hemisphere plus light bounced off the road.
   const Vec3 ambient = light.ambient * (0.6f + 0.4f * up) + Vec3(0.06f, 0.06f, 0.055f) * (1.f - up);

@@ -70,7 +70,7 @@ TEST(SyntheticScenes, WarpingFrame2ByGroundTruthReproducesFrame1) {
     const double gt_err = warpError(p, p.flow_noc.flow, diffuse);
     const double zero_err = warpError(p, zero, diffuse);
     SCOPED_TRACE("pair " + std::to_string(index));
-    EXPECT_LT(gt_err, 4.0);
+    EXPECT_LT(gt_err, 5.0);  // grey levels; moving shadows and AA edges stay
     EXPECT_LT(gt_err, 0.3 * zero_err) << "gt " << gt_err << " zero flow " << zero_err;
     // Sub-pixel exactness: the flow moved by half a pixel in any direction warps worse.
     for (const cv::Vec2f& shift :

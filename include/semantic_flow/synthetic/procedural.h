@@ -107,7 +107,7 @@ inline float valueNoise3(float x, float y, float z, uint32_t seed) {
 // Weight of a pattern detail of wavelength `lambda` seen through a pixel of size `footprint`:
 // 1 well below the Nyquist limit, 0 above it (the detail averages out inside the pixel).
 inline float bandWeight(float footprint, float lambda) {
-  return 1.f - smoothstepf(0.25f, 0.6f, footprint / lambda);
+  return 1.f - smoothstepf(0.2f, 0.5f, footprint / lambda);
 }
 
 // Fractal sum of `octaves` value-noise octaves, the first of wavelength `lambda`, each next one
@@ -123,6 +123,10 @@ inline float fbm2(float x, float y, float lambda, int octaves, float gain, float
     sum += w * amp * valueNoise2(x * f, y * f, seed + 101u * i);
     amp *= gain;
     f *= 2.03f;
+    // Rotate the domain between octaves so the lattice's axes do not show as blocks.
+    const float rx = 0.8f * x - 0.6f * y;
+    y = 0.6f * x + 0.8f * y;
+    x = rx;
   }
   return norm > 0.f ? sum / norm : 0.f;
 }
@@ -136,6 +140,13 @@ inline float fbm3(float x, float y, float z, float lambda, int octaves, float ga
     sum += w * amp * valueNoise3(x * f, y * f, z * f, seed + 101u * i);
     amp *= gain;
     f *= 2.03f;
+    // A fixed rotation between octaves (see fbm2).
+    const float rx = 0.8f * x - 0.36f * y + 0.48f * z;
+    const float ry = 0.6f * x + 0.48f * y - 0.64f * z;
+    const float rz = 0.8f * y + 0.6f * z;
+    x = rx;
+    y = ry;
+    z = rz;
   }
   return norm > 0.f ? sum / norm : 0.f;
 }

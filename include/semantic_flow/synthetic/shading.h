@@ -32,6 +32,9 @@ struct SurfaceLook {
   float reflectance = 0.f;  // mirror reflection weight (before the Fresnel term)
   float fresnel = 0.f;      // extra reflection at grazing angles
   float shininess = 0.f;    // > 0: a sun highlight of that Phong exponent
+  // Tilts the shading normal upwards by this much (normal + tilt * up, normalised): inclined
+  // glass (windscreens) on the vertical faces of box-shaped cabins, so they mirror the sky.
+  float tilt_up = 0.f;
 };
 
 SurfaceLook surfaceLook(const SurfaceSample& s, const Scene& scene, const PhotoTextureSet* photos);
