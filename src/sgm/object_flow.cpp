@@ -10,6 +10,7 @@
 #include "semantic_flow/error.h"
 #include "semantic_flow/geometry/epipolar.h"
 #include "semantic_flow/geometry/epipolar_lines.h"
+#include "semantic_flow/sgm/bidirectional_sgm.h"
 
 namespace semantic_flow {
 namespace {
@@ -107,7 +108,7 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
   const EpipolarLineField field(r.fit.F, size, K, mask);
   r.epipole_at_infinity = field.epipoleAtInfinity();
   r.epipole = field.epipole();
-  std::vector<float> d_fwd, d_bwd;
+  std::vector<float> d_fwd;
   for (size_t i = 0; i < p1.size(); ++i) {
     if (!r.fit.inliers[i]) continue;
     const Eigen::Vector2d a(p1[i].x, p1[i].y), b(p2[i].x, p2[i].y);
@@ -118,53 +119,30 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
   // Forward: image 1 -> image 2 over the object's bounding box.
   const cv::Rect roi = cv::boundingRect(mask);
   const EpipolarSearch search = makeEpipolarSearch(field, roi, mask(roi), steps, false);
-  const CostVolume costs = buildEpipolarCostVolume(f1, f2, search, o.cost);
-  const SgmResult fwd = semiGlobalMatching(costs, search.mask, o.sgm);
-  r.sgm_valid = cv::countNonZero(fwd.label >= 0);
-
-  // Backward: image 2 -> image 1 over where the object landed.
-  cv::Mat mask2 = cv::Mat::zeros(size, CV_8U);
-  for (int y = 0; y < roi.height; ++y) {
-    for (int x = 0; x < roi.width; ++x) {
-      const float l = fwd.subpixel.at<float>(y, x);
-      if (!(l >= 0)) continue;
-      const cv::Point2f q = search.position(x, y, l);
-      const int qx = cvRound(q.x), qy = cvRound(q.y);
-      if (qx >= 0 && qy >= 0 && qx < size.width && qy < size.height) mask2.at<uchar>(qy, qx) = 255;
+  // Backward: image 2 -> image 1 over where the object landed, with the reverse geometry.
+  auto make_backward = [&](const cv::Mat& mask2) {
+    const EpipolarLineField back(r.fit.F.transpose(), size, K, mask2);
+    std::vector<float> d_bwd;
+    for (size_t i = 0; i < p1.size(); ++i) {
+      if (!r.fit.inliers[i]) continue;
+      const Eigen::Vector2d a(p1[i].x, p1[i].y), b(p2[i].x, p2[i].y);
+      d_bwd.push_back(static_cast<float>(back.disparity(b, a)));
     }
-  }
-  if (cv::countNonZero(mask2) == 0) {
+    float blo = 0, bhi = 0;
+    const std::vector<float> steps_b = rangeSteps(d_bwd, o, &blo, &bhi);
+    const cv::Rect roi2 = cv::boundingRect(mask2);
+    return makeEpipolarSearch(back, roi2, mask2(roi2), steps_b, false);
+  };
+  const BidirectionalSgmResult both = sgmWithLeftRightCheck(
+      f1, f2, search, make_backward, o.cost, o.sgm, o.lr_tolerance_px, o.backward_dilation_px);
+  r.sgm_valid = both.sgm_valid;
+  if (!both.backward_ran) {
     r.status = ObjectFlowStatus::kOk;
     r.status_text = "ok (every SGM match left the image)";
     return finish();
   }
-  const int k = 2 * o.backward_dilation_px + 1;
-  cv::dilate(mask2, mask2, cv::getStructuringElement(cv::MORPH_ELLIPSE, cv::Size(k, k)));
-  const EpipolarLineField back(r.fit.F.transpose(), size, K, mask2);
-  for (size_t i = 0; i < p1.size(); ++i) {
-    if (!r.fit.inliers[i]) continue;
-    const Eigen::Vector2d a(p1[i].x, p1[i].y), b(p2[i].x, p2[i].y);
-    d_bwd.push_back(static_cast<float>(back.disparity(b, a)));
-  }
-  float blo = 0, bhi = 0;
-  const std::vector<float> steps_b = rangeSteps(d_bwd, o, &blo, &bhi);
-  const cv::Rect roi2 = cv::boundingRect(mask2);
-  const EpipolarSearch search_b = makeEpipolarSearch(back, roi2, mask2(roi2), steps_b, false);
-  const SgmResult bwd =
-      semiGlobalMatching(buildEpipolarCostVolume(f2, f1, search_b, o.cost), search_b.mask, o.sgm);
-
-  LeftRightMapping mapping;
-  mapping.to_image2 = [&](cv::Point p, float l) {
-    const cv::Point2f q = search.position(p.x, p.y, l);
-    return cv::Point2f(q.x - roi2.x, q.y - roi2.y);
-  };
-  mapping.to_image1 = [&](cv::Point p, float l) {
-    const cv::Point2f q = search_b.position(p.x, p.y, l);
-    return cv::Point2f(q.x - roi.x, q.y - roi.y);
-  };
-  LeftRightStats stats;
-  const cv::Mat kept =
-      leftRightCheck(fwd.subpixel, bwd.subpixel, mapping, o.lr_tolerance_px, &stats);
+  const cv::Mat& kept = both.kept;
+  const LeftRightStats& stats = both.stats;
   r.lr_kept = stats.kept();
   for (int y = 0; y < roi.height; ++y) {
     for (int x = 0; x < roi.width; ++x) {

@@ -1,0 +1,164 @@
+#pragma once
+// Flow of the static background (paper section 4.3, after Yamaguchi et al. CVPR 2013):
+//  1. F from SIFT matches outside every instance mask (RANSAC + 8-point, fundamental_estimation.h);
+//     with known intrinsics also E (5-point) for comparison (and optionally for the flow).
+//  2. The vz-ratio parameterisation: de-rotation u_w fitted to F, epipole o', and per pixel
+//     d = delta * omega / (1 - omega) along the line through o' (epipolar_lines.h).
+//  3. SGM over omega labels with the network's costs (4 paths as the paper), forward and
+//     backward, left-right check -> semi-dense omega (sgm/bidirectional_sgm.h).
+//  4. 3D-geometry extrapolation: a missing omega is predicted from a line omega = a delta + b
+//     fitted to up to 50 omegas on the segment from p to o' (background pixels only).
+//  5. Slanted planes (MotionSLIC-like, background/slanted_planes.h) -> dense smooth omega.
+//
+// Omega labels. The range comes from the SIFT inliers' vz-ratios: their g = omega / (1 - omega)
+// = d / delta, between the `range_low_percentile` and `range_high_percentile` percentiles,
+// always including g = 0 (points at infinity), the upper end multiplied by
+// `range_high_factor` and both ends widened by `range_margin_px` at the reference delta (SIFT
+// rarely matches the fast road next to the car, whose flow is the largest). Labels are uniform
+// in g -- the disparity d = delta * g is then uniform in pixels for every pixel -- with a step of
+// 1 px at the reference delta (the `reference_delta_percentile` of the background pixels'
+// delta), i.e. step_g = 1 / delta_ref; beyond `max_labels` the step grows to fit the range.
+// The backward search (image 2 -> image 1, F^T) uses the same policy on its own geometry.
+//
+// Degenerate motion. When F is not determined because a homography explains the background
+// matches (pure rotation or no translation), the status is kDegenerate and the flow is the
+// homography's (H p - p on every background pixel) -- correct for a pure rotation, whatever
+// the depth; the omega maps stay NaN. An epipole at infinity (sideways motion) has no vz-ratio:
+// kFailed with that reason (the per-object stage's disparity search covers that case).
+#include <string>
+#include <vector>
+
+#include <Eigen/Core>
+#include <opencv2/core.hpp>
+
+#include "semantic_flow/background/slanted_planes.h"
+#include "semantic_flow/flow_field.h"
+#include "semantic_flow/geometry/epipolar_lines.h"
+#include "semantic_flow/geometry/fundamental_estimation.h"
+#include "semantic_flow/matcher/feature_map.h"
+#include "semantic_flow/sgm/epipolar_cost_volume.h"
+#include "semantic_flow/sgm/sgm_kernel.h"
+
+namespace semantic_flow {
+
+struct BackgroundFlowOptions {
+  // ---- 1. matching and F
+  FundamentalOptions fundamental;  // RANSAC 8-point (threshold, iterations, degeneracy tests)
+  int sift_features = 8000;        // cv::SIFT nfeatures (0 = all)
+  float sift_ratio = 0.8f;         // Lowe's ratio test
+  int foreground_margin_px = 5;    // instance masks are dilated by this before SIFT
+  // With intrinsics, estimate E too (always, for the comparison); use it for the flow instead
+  // of F (F = K^-T E K^-1) only when this is set and E succeeded.
+  bool flow_from_essential = false;
+  // ---- 2./3. omega labels and SGM
+  EpipolarCostOptions cost;
+  SgmParams sgm = [] {
+    SgmParams p;
+    p.paths = 4;  // the paper: 4 directions
+    return p;
+  }();
+  double range_low_percentile = 0.01, range_high_percentile = 0.99;
+  double range_high_factor = 1.5;
+  double range_margin_px = 6.0;
+  double reference_delta_percentile = 0.75;
+  int max_labels = 192;
+  float lr_tolerance_px = 1.5f;
+  int backward_dilation_px = 4;
+  // ---- 4. extrapolation
+  int extrapolation_samples = 50;            // the paper: up to 50
+  int extrapolation_min_samples = 6;         // fewer: no prediction (the planes fill it)
+  double extrapolation_min_spread_px = 4.0;  // delta spread below this: constant model
+  // ---- 5. slanted planes
+  SlantedPlaneOptions planes;
+  // ---- stop early (benchmarking the steps); later outputs stay empty
+  bool run_extrapolation = true;
+  bool run_slanted_planes = true;
+};
+
+enum class BackgroundStatus {
+  kOk,
+  kDegenerate,  // no translation: the flow is the homography's (status_text says so)
+  kFailed,      // no usable geometry (too few matches, bad fit, epipole at infinity)
+};
+const char* toString(BackgroundStatus s);
+
+struct BackgroundFlowResult {
+  BackgroundStatus status = BackgroundStatus::kFailed;
+  std::string status_text;
+  EpipolarFit fit;  // F from SIFT (8-point RANSAC)
+  bool has_essential = false;
+  EssentialFit essential;                            // E (5-point), when intrinsics were known
+  Eigen::Matrix3d F_used = Eigen::Matrix3d::Zero();  // what the flow used
+  Eigen::Matrix3d homography = Eigen::Matrix3d::Identity();  // kDegenerate only
+  Eigen::Vector2d epipole = Eigen::Vector2d::Zero();         // o', image 2 (pixels)
+  bool epipole_at_infinity = false;
+  Eigen::Vector3d rotation = Eigen::Vector3d::Zero();  // de-rotation w (rotation vector)
+  // Omega labels (see the header comment).
+  std::vector<float> omega_labels;  // omega of each forward label
+  double reference_delta = 0;
+  // CV_32F image size, NaN where missing (and on foreground pixels).
+  cv::Mat omega_sgm, omega_extrapolated, omega_dense;
+  cv::Mat delta;  // CV_32F |p + u_w(p) - o'| for every pixel
+  // Image size, valid on background pixels that have the step's omega.
+  FlowField flow_sgm, flow_extrapolated, flow_dense;
+  cv::Mat superpixels;  // CV_32S labels of the slanted-plane stage (-1 = foreground)
+  SlantedPlaneStats plane_stats;
+  struct {
+    double matching = 0, sgm = 0, extrapolation = 0, slanted_planes = 0;
+  } seconds;
+  int sift_matches = 0;  // ratio-test matches on the background
+  int background_pixels = 0;
+  int sgm_valid = 0;     // forward SGM labels
+  int lr_kept = 0;       // after the left-right check
+  int extrapolated = 0;  // pixels filled by the extrapolation
+};
+
+// image1/2: 8-bit grey or BGR, same size. features1/2: full-image FeatureMaps of that size.
+// foreground: CV_8U (!= 0 = some instance), image-sized, or empty. K: intrinsics (the camera's
+// when intrinsics_known, else e.g. assumedIntrinsics(size): only the de-rotation uses it then).
+// Throws Error on size/type mismatches; geometry failures are reported in the status.
+BackgroundFlowResult estimateBackgroundFlow(const cv::Mat& image1, const cv::Mat& image2,
+                                            const FeatureMap& features1,
+                                            const FeatureMap& features2, const cv::Mat& foreground,
+                                            const Eigen::Matrix3d& K, bool intrinsics_known,
+                                            const BackgroundFlowOptions& options = {});
+
+// ---- the steps, exposed for tests, the benchmark and other stages
+
+// Step 1 alone: SIFT matches on the background (keypoints of image 1 outside the dilated
+// foreground), F by RANSAC 8-point, and E (5-point) when intrinsics_known.
+struct BackgroundGeometry {
+  std::vector<cv::Point2f> p1, p2;  // ratio-test SIFT matches
+  EpipolarFit fit;
+  bool has_essential = false;
+  EssentialFit essential;
+  double seconds = 0;
+};
+BackgroundGeometry estimateBackgroundGeometry(const cv::Mat& image1, const cv::Mat& image2,
+                                              const cv::Mat& foreground, const Eigen::Matrix3d& K,
+                                              bool intrinsics_known,
+                                              const BackgroundFlowOptions& options = {});
+
+// Flow of omega along the lines of `field`: p' = rotated(p) + disparityFromOmega(delta, omega)
+// * direction(p). NaN omegas (or omega >= 1) give invalid pixels. Throws for an epipole at
+// infinity.
+FlowField flowFromOmega(const EpipolarLineField& field, const cv::Mat& omega);
+// The inverse: omega of a flow field along the lines of `field` (its component along the line;
+// NaN where invalid).
+cv::Mat omegaFromFlow(const EpipolarLineField& field, const FlowField& flow);
+
+struct ExtrapolationOptions {
+  int samples = 50;
+  int min_samples = 6;
+  double min_spread_px = 4.0;
+  float omega_min = -1e30f, omega_max = 0.999f;  // predictions are clamped to this range
+};
+// Fills the NaN pixels of `omega` (CV_32F) that are background (background != 0) from a
+// line omega = a * delta + b through the measured omegas on the segment towards `epipole`
+// (image 1 coordinates; foreground and missing pixels skipped). `delta`: CV_32F per pixel.
+// Returns the filled map; *filled counts the predictions.
+cv::Mat extrapolateOmega(const cv::Mat& omega, const cv::Mat& delta, const cv::Mat& background,
+                         const Eigen::Vector2d& epipole, const ExtrapolationOptions& options,
+                         int* filled = nullptr);
+
+}  // namespace semantic_flow

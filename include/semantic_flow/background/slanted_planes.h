@@ -1,0 +1,97 @@
+#pragma once
+// Slanted-plane smoothing of the background's vz-ratios, after Yamaguchi et al.'s StereoSLIC /
+// MotionSLIC (ECCV 2012 / CVPR 2013; the paper's section 4.3): the image is cut into
+// superpixels, each carries a plane omega = A (x - x_c) + B (y - y_c) + C, and every pair of
+// neighbouring superpixels a boundary type (coplanar, hinge, occlusion with a named occluder).
+// Block coordinate descent over
+//   E = sum_p [ lambda_colour |Lab(p) - mu_s|^2 / colour_scale^2 + lambda_position |p - c_s|^2 /
+//   S^2
+//             + lambda_data w_p rho(r_p) ] + lambda_boundary * #(4-neighbours in other superpixels)
+//     + lambda_smooth * sum_{i~j} E_ij(type),
+// with r_p = delta_p (omega_s(p) - omega_p) the disparity residual in pixels (delta_p =
+// |p + u_w(p) - o'|, so a residual is what it costs in flow), rho = Huber at data_huber_px, and
+//   coplanar:  mean over S_i u S_j of delta^2 (omega_i - omega_j)^2   (the planes agree everywhere)
+//   hinge:     lambda_hinge + mean over the shared boundary B_ij of the same (they meet there)
+//   occlusion: lambda_occlusion, only allowed when the occluder is in front of the occluded
+//              plane (larger |omega|, i.e. closer) on at least 90 % of B_ij; otherwise
+//              lambda_occlusion + lambda_violation.
+// Blocks: (a) planes, a few Gauss-Seidel sweeps of each superpixel's 3x3 weighted least squares
+// (IRLS weights of the Huber data term, coupled to its neighbours' current planes through the
+// coplanar / hinge terms: texture-less or saturated superpixels without any omega get their
+// plane from their neighbours this way); (b) boundary types, each pair's cheapest type given the
+// planes; (c) assignments, each boundary pixel moves to the neighbouring superpixel of lowest
+// pixel energy (colour, position, data, boundary length); then means and centres are updated.
+//
+// Simplifications against Yamaguchi et al., stated: the planes are updated per superpixel
+// (Gauss-Seidel) instead of one joint sparse solve; the pixel-assignment step ignores how a
+// move changes the boundary-type terms (it uses the boundary length only) and does not enforce
+// superpixel connectivity; the omegas are the fixed input of the energy (the SGM + extrapolated
+// map; MotionSLIC's own data term is the matching cost of every label), so this stage smooths
+// and fills the semi-dense estimate rather than re-matching. Superpixels start from OpenCV's
+// SLIC (ximgproc) on the Lab image.
+#include <vector>
+
+#include <Eigen/Core>
+#include <opencv2/core.hpp>
+
+namespace semantic_flow {
+
+struct SlantedPlaneOptions {
+  int superpixel_size = 20;  // SLIC region size S (pixels)
+  float slic_ruler = 15.f;   // SLIC compactness
+  int slic_iterations = 10;
+  int rounds = 5;        // block-coordinate-descent rounds
+  int plane_sweeps = 3;  // Gauss-Seidel sweeps of the plane block per round
+  double data_huber_px = 2.0;
+  // Weight of pixels whose omega was extrapolated rather than matched (w_p; matched: 1).
+  double extrapolated_weight = 0.5;
+  double lambda_data = 1.0;
+  double lambda_colour = 1.0, colour_scale = 12.0;  // Lab units
+  double lambda_position = 1.0;
+  double lambda_boundary = 0.5;
+  // Pair terms, in px^2 of disparity, multiplied by lambda_smooth (~ a superpixel's pixel count
+  // times the data weight, so one pair weighs like one superpixel's data).
+  double lambda_smooth = 150.0;
+  double lambda_hinge = 1.0;
+  double lambda_occlusion = 6.0;
+  double lambda_violation = 20.0;
+};
+
+enum class BoundaryType { kCoplanar, kHinge, kOcclusion };
+
+struct SlantedPlaneBoundary {
+  int i = 0, j = 0;  // superpixels, i < j
+  BoundaryType type = BoundaryType::kCoplanar;
+  int occluder = -1;  // i or j for kOcclusion
+  int length = 0;     // boundary pixels
+};
+
+struct SlantedPlaneStats {
+  int superpixels = 0;
+  int coplanar = 0, hinge = 0, occlusion = 0;
+  int rounds = 0;
+  int moved_pixels = 0;       // pixel reassignments over all rounds
+  int empty_superpixels = 0;  // superpixels without any omega (planes from neighbours)
+};
+
+struct SlantedPlaneResult {
+  cv::Mat omega;                        // CV_32F, the planes' omega on region pixels, NaN elsewhere
+  cv::Mat labels;                       // CV_32S superpixel of each region pixel, -1 elsewhere
+  std::vector<Eigen::Vector3d> planes;  // (A, B, C) per superpixel
+  std::vector<Eigen::Vector2d> centres;  // (x_c, y_c) per superpixel
+  std::vector<SlantedPlaneBoundary> boundaries;
+  SlantedPlaneStats stats;
+};
+
+// image: 8-bit grey or BGR. omega: CV_32F, NaN = missing. measured: CV_8U, != 0 where omega was
+// matched (weight 1), elsewhere extrapolated (extrapolated_weight); may be empty (all matched).
+// delta: CV_32F. region: CV_8U, != 0 = background pixels to cover. depth_sign: +1 when larger
+// omega is closer (forward motion, v_z > 0), -1 otherwise. initial_labels: CV_32S superpixels to
+// start from instead of SLIC (>= 0; may be empty). Throws Error on size/type mismatches.
+SlantedPlaneResult fitSlantedPlanes(const cv::Mat& image, const cv::Mat& omega,
+                                    const cv::Mat& measured, const cv::Mat& delta,
+                                    const cv::Mat& region, double depth_sign,
+                                    const SlantedPlaneOptions& options = {},
+                                    const cv::Mat& initial_labels = cv::Mat());
+
+}  // namespace semantic_flow

@@ -1,0 +1,503 @@
+#include "semantic_flow/background/background_flow.h"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <limits>
+#include <sstream>
+
+#include <opencv2/calib3d.hpp>
+#include <opencv2/features2d.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include "semantic_flow/error.h"
+#include "semantic_flow/geometry/epipolar.h"
+#include "semantic_flow/geometry/epipolar_lines.h"
+#include "semantic_flow/sgm/bidirectional_sgm.h"
+#include "semantic_flow/sgm/object_flow.h"
+
+namespace semantic_flow {
+namespace {
+
+using Clock = std::chrono::steady_clock;
+constexpr float kNaN = std::numeric_limits<float>::quiet_NaN();
+
+double since(Clock::time_point t0) {
+  return std::chrono::duration<double>(Clock::now() - t0).count();
+}
+
+double percentile(std::vector<double> v, double q) {
+  if (v.empty()) return 0;
+  const size_t i = std::min(v.size() - 1, static_cast<size_t>(q * (v.size() - 1) + 0.5));
+  std::nth_element(v.begin(), v.begin() + static_cast<std::ptrdiff_t>(i), v.end());
+  return v[i];
+}
+
+cv::Mat toGrey(const cv::Mat& image) {
+  if (image.type() == CV_8UC1) return image;
+  if (image.type() == CV_8UC3) {
+    cv::Mat g;
+    cv::cvtColor(image, g, cv::COLOR_BGR2GRAY);
+    return g;
+  }
+  throw Error("estimateBackgroundFlow: images must be 8-bit grey or BGR");
+}
+
+// SIFT matches with Lowe's ratio test; keypoints of image 1 only where `mask1` != 0.
+void siftMatches(const cv::Mat& g1, const cv::Mat& g2, const cv::Mat& mask1,
+                 const BackgroundFlowOptions& o, std::vector<cv::Point2f>& p1,
+                 std::vector<cv::Point2f>& p2) {
+  cv::Ptr<cv::SIFT> sift = cv::SIFT::create(o.sift_features);
+  std::vector<cv::KeyPoint> k1, k2;
+  cv::Mat d1, d2;
+  sift->detectAndCompute(g1, mask1, k1, d1);
+  sift->detectAndCompute(g2, cv::noArray(), k2, d2);
+  if (k1.size() < 2 || k2.size() < 2) return;
+  cv::BFMatcher matcher(cv::NORM_L2);
+  std::vector<std::vector<cv::DMatch>> knn;
+  matcher.knnMatch(d1, d2, knn, 2);
+  for (const auto& m : knn) {
+    if (m.size() < 2 || m[0].distance > o.sift_ratio * m[1].distance) continue;
+    p1.push_back(k1[m[0].queryIdx].pt);
+    p2.push_back(k2[m[0].trainIdx].pt);
+  }
+}
+
+// Labels uniform in g = omega / (1 - omega) (see the header): `gs` are the inliers' g, `deltas`
+// a sample of the searched pixels' delta.
+std::vector<float> omegaSteps(std::vector<double> gs, std::vector<double> deltas,
+                              const BackgroundFlowOptions& o, double* delta_ref_out) {
+  if (gs.empty() || deltas.empty()) throw Error("omegaSteps: no inliers or pixels");
+  double lo = std::min(percentile(gs, o.range_low_percentile), 0.0);
+  double hi = std::max(percentile(gs, o.range_high_percentile), 0.0);
+  // Widen away from g = 0 on the side(s) with motion, then by the pixel margin.
+  lo *= o.range_high_factor;
+  hi *= o.range_high_factor;
+  const double delta_ref = std::max(percentile(deltas, o.reference_delta_percentile), 1.0);
+  lo -= o.range_margin_px / delta_ref;
+  hi += o.range_margin_px / delta_ref;
+  lo = std::max(lo, -0.95);  // g > -1 (omega finite)
+  if (delta_ref_out) *delta_ref_out = delta_ref;
+  const int n1 = static_cast<int>(std::floor((hi - lo) * delta_ref)) + 1;
+  const int n = std::clamp(n1, 2, std::max(2, o.max_labels));
+  const double step = n1 <= n ? 1.0 / delta_ref : (hi - lo) / (n - 1);
+  std::vector<float> steps(n);
+  for (int i = 0; i < n; ++i) steps[i] = static_cast<float>(lo + step * i);
+  return steps;
+}
+
+double gOfLabel(const std::vector<float>& steps, float label) {
+  const int n = static_cast<int>(steps.size());
+  const float l = std::clamp(label, 0.f, static_cast<float>(n - 1));
+  const int k = std::min(static_cast<int>(l), n - 2);
+  const float a = l - k;
+  return (1 - a) * steps[k] + a * steps[k + 1];
+}
+
+cv::Mat deltaMap(const EpipolarLineField& field, cv::Size size) {
+  cv::Mat d(size, CV_32F);
+  cv::parallel_for_(cv::Range(0, size.height), [&](const cv::Range& r) {
+    for (int y = r.start; y < r.end; ++y)
+      for (int x = 0; x < size.width; ++x)
+        d.at<float>(y, x) = static_cast<float>(field.delta(Eigen::Vector2d(x, y)));
+  });
+  return d;
+}
+
+std::vector<double> sampleValues(const cv::Mat& values, const cv::Mat& mask, int step) {
+  std::vector<double> v;
+  for (int y = 0; y < values.rows; y += step)
+    for (int x = 0; x < values.cols; x += step)
+      if (mask.empty() || mask.at<uchar>(y, x)) v.push_back(values.at<float>(y, x));
+  return v;
+}
+
+FlowField homographyFlow(const Eigen::Matrix3d& H, const cv::Mat& background) {
+  FlowField f(cv::Mat(background.size(), CV_32FC2, cv::Scalar(0, 0)), background.clone());
+  for (int y = 0; y < background.rows; ++y) {
+    for (int x = 0; x < background.cols; ++x) {
+      const Eigen::Vector3d q = H * Eigen::Vector3d(x, y, 1);
+      if (!background.at<uchar>(y, x) || std::abs(q.z()) < 1e-12) {
+        f.valid.at<uchar>(y, x) = 0;
+        continue;
+      }
+      f.flow.at<cv::Vec2f>(y, x) =
+          cv::Vec2f(static_cast<float>(q.x() / q.z() - x), static_cast<float>(q.y() / q.z() - y));
+    }
+  }
+  return f;
+}
+
+// Least squares omega = a * delta + b with one rejection pass (3 robust sigmas).
+bool fitLine(const std::vector<double>& d, const std::vector<double>& w, double min_spread,
+             double* a, double* b) {
+  const size_t n = d.size();
+  std::vector<uint8_t> use(n, 1);
+  for (int pass = 0; pass < 2; ++pass) {
+    double sw = 0, sd = 0, sdd = 0, sdw = 0, sww = 0, dmin = 1e300, dmax = -1e300;
+    size_t m = 0;
+    for (size_t i = 0; i < n; ++i) {
+      if (!use[i]) continue;
+      ++m;
+      sd += d[i];
+      sdd += d[i] * d[i];
+      sw += w[i];
+      sdw += d[i] * w[i];
+      sww += w[i] * w[i];
+      dmin = std::min(dmin, d[i]);
+      dmax = std::max(dmax, d[i]);
+    }
+    if (m == 0) return false;
+    const double var = sdd / m - (sd / m) * (sd / m);
+    if (dmax - dmin < min_spread || var <= 1e-12) {
+      *a = 0;
+      *b = sw / m;
+    } else {
+      *a = (sdw / m - (sd / m) * (sw / m)) / var;
+      *b = sw / m - *a * sd / m;
+    }
+    if (pass == 1) break;
+    std::vector<double> res;
+    for (size_t i = 0; i < n; ++i) res.push_back(std::abs(w[i] - (*a * d[i] + *b)));
+    const double sigma = 1.4826 * percentile(res, 0.5);
+    if (!(sigma > 0)) break;
+    for (size_t i = 0; i < n; ++i) use[i] = res[i] <= 3 * sigma;
+  }
+  return true;
+}
+
+}  // namespace
+
+BackgroundGeometry estimateBackgroundGeometry(const cv::Mat& image1, const cv::Mat& image2,
+                                              const cv::Mat& foreground, const Eigen::Matrix3d& K,
+                                              bool intrinsics_known,
+                                              const BackgroundFlowOptions& o) {
+  const auto t0 = Clock::now();
+  if (image1.empty() || image2.size() != image1.size()) {
+    throw Error("estimateBackgroundGeometry: the two images must be non-empty and of one size");
+  }
+  if (!foreground.empty() && (foreground.size() != image1.size() || foreground.type() != CV_8UC1)) {
+    throw Error("estimateBackgroundGeometry: foreground must be an image-sized CV_8U mask");
+  }
+  const cv::Mat g1 = toGrey(image1), g2 = toGrey(image2);
+  cv::Mat sift_mask(g1.size(), CV_8U, cv::Scalar(255));
+  if (!foreground.empty()) {
+    cv::Mat grown = foreground != 0;
+    if (o.foreground_margin_px > 0) {
+      const int k = 2 * o.foreground_margin_px + 1;
+      cv::dilate(grown, grown, cv::getStructuringElement(cv::MORPH_ELLIPSE, cv::Size(k, k)));
+    }
+    sift_mask.setTo(0, grown);
+  }
+  BackgroundGeometry g;
+  siftMatches(g1, g2, sift_mask, o, g.p1, g.p2);
+  g.fit = estimateFundamental(g.p1, g.p2, o.fundamental);
+  if (intrinsics_known) {
+    g.has_essential = true;
+    g.essential = estimateEssential(g.p1, g.p2, K, o.fundamental);
+  }
+  g.seconds = since(t0);
+  return g;
+}
+
+const char* toString(BackgroundStatus s) {
+  switch (s) {
+    case BackgroundStatus::kOk:
+      return "ok";
+    case BackgroundStatus::kDegenerate:
+      return "degenerate";
+    case BackgroundStatus::kFailed:
+      return "failed";
+  }
+  return "?";
+}
+
+FlowField flowFromOmega(const EpipolarLineField& field, const cv::Mat& omega) {
+  if (field.epipoleAtInfinity()) throw Error("flowFromOmega: the epipole is at infinity");
+  if (omega.type() != CV_32FC1) throw Error("flowFromOmega: omega must be CV_32F");
+  FlowField f(cv::Mat(omega.size(), CV_32FC2, cv::Scalar(0, 0)),
+              cv::Mat::zeros(omega.size(), CV_8U));
+  cv::parallel_for_(cv::Range(0, omega.rows), [&](const cv::Range& r) {
+    for (int y = r.start; y < r.end; ++y) {
+      for (int x = 0; x < omega.cols; ++x) {
+        const float w = omega.at<float>(y, x);
+        if (!(w < 1.f)) continue;  // NaN or >= 1
+        const Eigen::Vector2d p(x, y);
+        const Eigen::Vector2d q = field.position(p, disparityFromOmega(field.delta(p), w));
+        f.flow.at<cv::Vec2f>(y, x) =
+            cv::Vec2f(static_cast<float>(q.x() - x), static_cast<float>(q.y() - y));
+        f.valid.at<uchar>(y, x) = 255;
+      }
+    }
+  });
+  return f;
+}
+
+cv::Mat omegaFromFlow(const EpipolarLineField& field, const FlowField& flow) {
+  if (field.epipoleAtInfinity()) throw Error("omegaFromFlow: the epipole is at infinity");
+  cv::Mat omega(flow.size(), CV_32F, cv::Scalar(kNaN));
+  for (int y = 0; y < omega.rows; ++y) {
+    for (int x = 0; x < omega.cols; ++x) {
+      if (!flow.valid.empty() && !flow.valid.at<uchar>(y, x)) continue;
+      const cv::Vec2f u = flow.flow.at<cv::Vec2f>(y, x);
+      const Eigen::Vector2d p(x, y);
+      const double d = field.disparity(p, p + Eigen::Vector2d(u[0], u[1]));
+      omega.at<float>(y, x) = static_cast<float>(omegaFromDisparity(field.delta(p), d));
+    }
+  }
+  return omega;
+}
+
+cv::Mat extrapolateOmega(const cv::Mat& omega, const cv::Mat& delta, const cv::Mat& background,
+                         const Eigen::Vector2d& epipole, const ExtrapolationOptions& o,
+                         int* filled) {
+  if (omega.type() != CV_32FC1 || delta.type() != CV_32FC1 || delta.size() != omega.size() ||
+      background.size() != omega.size() || background.type() != CV_8UC1) {
+    throw Error("extrapolateOmega: omega, delta (CV_32F) and background (CV_8U) must match");
+  }
+  if (!epipole.allFinite()) throw Error("extrapolateOmega: the epipole must be finite");
+  cv::Mat out = omega.clone();
+  std::vector<int> counts(static_cast<size_t>(omega.rows), 0);
+  const int W = omega.cols, H = omega.rows;
+  cv::parallel_for_(cv::Range(0, H), [&](const cv::Range& r) {
+    std::vector<double> ds, ws;
+    for (int y = r.start; y < r.end; ++y) {
+      for (int x = 0; x < W; ++x) {
+        if (!background.at<uchar>(y, x) || std::isfinite(omega.at<float>(y, x))) continue;
+        const float dp = delta.at<float>(y, x);
+        if (!std::isfinite(dp)) continue;
+        // Walk from p towards the epipole, one pixel along the dominant axis per step.
+        const double vx = epipole.x() - x, vy = epipole.y() - y;
+        const double len = std::max(std::abs(vx), std::abs(vy));
+        if (len < 1) continue;
+        const double sx = vx / len, sy = vy / len;
+        ds.clear();
+        ws.clear();
+        for (int t = 1; t <= static_cast<int>(len); ++t) {
+          const int qx = static_cast<int>(std::lround(x + t * sx));
+          const int qy = static_cast<int>(std::lround(y + t * sy));
+          if (qx < 0 || qy < 0 || qx >= W || qy >= H) {
+            // The epipole may lie outside the image: skip ahead until the segment re-enters
+            // (it never does once it has left towards an outside epipole).
+            if (t > 1) break;
+            continue;
+          }
+          if (!background.at<uchar>(qy, qx)) continue;
+          const float w = omega.at<float>(qy, qx);
+          if (!std::isfinite(w)) continue;
+          ds.push_back(delta.at<float>(qy, qx));
+          ws.push_back(w);
+          if (static_cast<int>(ds.size()) >= o.samples) break;
+        }
+        if (static_cast<int>(ds.size()) < o.min_samples) continue;
+        double a = 0, b = 0;
+        if (!fitLine(ds, ws, o.min_spread_px, &a, &b)) continue;
+        const double w = std::clamp(a * dp + b, static_cast<double>(o.omega_min),
+                                    static_cast<double>(o.omega_max));
+        out.at<float>(y, x) = static_cast<float>(w);
+        ++counts[static_cast<size_t>(y)];
+      }
+    }
+  });
+  if (filled) {
+    *filled = 0;
+    for (int c : counts) *filled += c;
+  }
+  return out;
+}
+
+BackgroundFlowResult estimateBackgroundFlow(const cv::Mat& image1, const cv::Mat& image2,
+                                            const FeatureMap& f1, const FeatureMap& f2,
+                                            const cv::Mat& foreground, const Eigen::Matrix3d& K,
+                                            bool intrinsics_known, const BackgroundFlowOptions& o) {
+  const cv::Size size = image1.size();
+  if (image1.empty() || image2.size() != size) {
+    throw Error("estimateBackgroundFlow: the two images must be non-empty and of one size");
+  }
+  if (f1.width != size.width || f1.height != size.height || f2.width != size.width ||
+      f2.height != size.height || f1.dim != f2.dim || f1.empty()) {
+    throw Error("estimateBackgroundFlow: feature maps must match the image size");
+  }
+  if (!foreground.empty() && (foreground.size() != size || foreground.type() != CV_8UC1)) {
+    throw Error("estimateBackgroundFlow: foreground must be an image-sized CV_8U mask");
+  }
+  const cv::Mat g1 = toGrey(image1), g2 = toGrey(image2);
+  BackgroundFlowResult r;
+  const cv::Mat background =
+      foreground.empty() ? cv::Mat(size, CV_8U, cv::Scalar(255)) : cv::Mat(foreground == 0);
+  r.background_pixels = cv::countNonZero(background);
+  auto emptyOutputs = [&]() {
+    r.omega_sgm = cv::Mat(size, CV_32F, cv::Scalar(kNaN));
+    r.omega_extrapolated = r.omega_sgm.clone();
+    r.omega_dense = r.omega_sgm.clone();
+    const FlowField none(cv::Mat(size, CV_32FC2, cv::Scalar(0, 0)), cv::Mat::zeros(size, CV_8U));
+    r.flow_sgm = none;
+    r.flow_extrapolated = FlowField(none.flow.clone(), none.valid.clone());
+    r.flow_dense = FlowField(none.flow.clone(), none.valid.clone());
+  };
+  emptyOutputs();
+  if (r.background_pixels == 0) {
+    r.status_text = "failed: no background pixel";
+    return r;
+  }
+
+  // ---- 1. SIFT on the background, F (and E)
+  BackgroundGeometry geo = estimateBackgroundGeometry(g1, g2, foreground, K, intrinsics_known, o);
+  const std::vector<cv::Point2f>& p1 = geo.p1;
+  const std::vector<cv::Point2f>& p2 = geo.p2;
+  r.sift_matches = static_cast<int>(p1.size());
+  r.fit = geo.fit;
+  r.has_essential = geo.has_essential;
+  r.essential = geo.essential;
+  r.seconds.matching = geo.seconds;
+
+  const bool use_e = o.flow_from_essential && r.has_essential && r.essential.ok();
+  if (!r.fit.ok() && !use_e) {
+    if (r.fit.status == FitStatus::Degenerate && p1.size() >= 4) {
+      // No translation (or none measurable): one homography maps the background.
+      std::vector<uchar> inl;
+      const cv::Mat Hcv =
+          cv::findHomography(p1, p2, cv::RANSAC, o.fundamental.homography_threshold_px, inl);
+      if (!Hcv.empty()) {
+        for (int i = 0; i < 3; ++i)
+          for (int j = 0; j < 3; ++j) r.homography(i, j) = Hcv.at<double>(i, j);
+        r.status = BackgroundStatus::kDegenerate;
+        r.status_text = "degenerate: " + r.fit.reason +
+                        "; background flow from the homography of " +
+                        std::to_string(cv::countNonZero(inl)) + "/" + std::to_string(p1.size()) +
+                        " SIFT matches (no translation to estimate "
+                        "depth from)";
+        r.flow_sgm = homographyFlow(r.homography, background);
+        r.flow_extrapolated = r.flow_sgm;
+        r.flow_dense = r.flow_sgm;
+        return r;
+      }
+    }
+    r.status = BackgroundStatus::kFailed;
+    r.status_text = std::string("failed: F ") + toString(r.fit.status) + ": " + r.fit.reason;
+    return r;
+  }
+  const std::vector<uint8_t>& inliers = use_e ? r.essential.inliers : r.fit.inliers;
+  r.F_used = use_e ? fundamentalFromEssential(r.essential.E, K, K) : r.fit.F;
+
+  // ---- 2. lines through the epipole, omega labels
+  auto t0 = Clock::now();
+  const EpipolarLineField field(r.F_used, size, K, background);
+  r.epipole_at_infinity = field.epipoleAtInfinity();
+  r.epipole = field.epipole();
+  r.rotation = field.rotation().w;
+  if (r.epipole_at_infinity) {
+    r.status = BackgroundStatus::kFailed;
+    r.status_text =
+        "failed: the background epipole is at infinity (motion parallel to the "
+        "image plane), the vz-ratio is undefined";
+    return r;
+  }
+  r.delta = deltaMap(field, size);
+  std::vector<double> g_fwd, g_bwd;
+  for (size_t i = 0; i < p1.size(); ++i) {
+    if (!inliers[i]) continue;
+    const Eigen::Vector2d a(p1[i].x, p1[i].y), b(p2[i].x, p2[i].y);
+    g_fwd.push_back(field.disparity(a, b) / std::max(field.delta(a), 1e-6));
+  }
+  const std::vector<float> steps =
+      omegaSteps(g_fwd, sampleValues(r.delta, background, 4), o, &r.reference_delta);
+  for (float g : steps) r.omega_labels.push_back(g / (1 + g));
+
+  // ---- 3. SGM over omega, forward and backward, LR check
+  const cv::Rect roi = cv::boundingRect(background);
+  const EpipolarSearch search = makeEpipolarSearch(field, roi, background(roi), steps, true);
+  auto make_backward = [&](const cv::Mat& mask2) {
+    const EpipolarLineField back(r.F_used.transpose(), size, K, mask2);
+    const cv::Rect roi2 = cv::boundingRect(mask2);
+    if (back.epipoleAtInfinity()) {
+      std::vector<float> d;
+      for (size_t i = 0; i < p1.size(); ++i) {
+        if (!inliers[i]) continue;
+        d.push_back(static_cast<float>(
+            back.disparity(Eigen::Vector2d(p2[i].x, p2[i].y), Eigen::Vector2d(p1[i].x, p1[i].y))));
+      }
+      std::sort(d.begin(), d.end());
+      return makeEpipolarSearch(back, roi2, mask2(roi2),
+                                disparitySteps(d.front() - 12.f, d.back() + 12.f, o.max_labels),
+                                false);
+    }
+    std::vector<double> gb, deltas;
+    for (size_t i = 0; i < p1.size(); ++i) {
+      if (!inliers[i]) continue;
+      const Eigen::Vector2d a(p2[i].x, p2[i].y), b(p1[i].x, p1[i].y);
+      gb.push_back(back.disparity(a, b) / std::max(back.delta(a), 1e-6));
+    }
+    for (int y = 0; y < size.height; y += 4)
+      for (int x = 0; x < size.width; x += 4)
+        if (mask2.at<uchar>(y, x)) deltas.push_back(back.delta(Eigen::Vector2d(x, y)));
+    if (deltas.empty()) deltas.push_back(r.reference_delta);
+    return makeEpipolarSearch(back, roi2, mask2(roi2), omegaSteps(gb, deltas, o, nullptr), true);
+  };
+  const BidirectionalSgmResult both = sgmWithLeftRightCheck(
+      f1, f2, search, make_backward, o.cost, o.sgm, o.lr_tolerance_px, o.backward_dilation_px);
+  r.sgm_valid = both.sgm_valid;
+  r.lr_kept = both.stats.kept();
+  for (int y = 0; y < roi.height; ++y) {
+    for (int x = 0; x < roi.width; ++x) {
+      const float l = both.kept.at<float>(y, x);
+      if (!(l >= 0) || !search.mask.at<uchar>(y, x)) continue;
+      const double g = gOfLabel(steps, l);
+      r.omega_sgm.at<float>(y + roi.y, x + roi.x) = static_cast<float>(g / (1 + g));
+    }
+  }
+  r.flow_sgm = flowFromOmega(field, r.omega_sgm);
+  r.seconds.sgm = since(t0);
+  std::ostringstream text;
+  text << "ok: " << (use_e ? "E" : "F") << " from "
+       << (use_e ? r.essential.num_inliers : r.fit.num_inliers) << "/" << p1.size()
+       << " SIFT matches; epipole (" << r.epipole.x() << ", " << r.epipole.y() << "); "
+       << steps.size() << " omega labels [" << r.omega_labels.front() << ", "
+       << r.omega_labels.back() << "] (delta_ref " << r.reference_delta << " px); SGM "
+       << r.sgm_valid << ", LR kept " << r.lr_kept << "/" << r.background_pixels;
+  r.status = BackgroundStatus::kOk;
+  r.status_text = text.str();
+  if (!o.run_extrapolation) return r;
+
+  // ---- 4. extrapolation towards the epipole (image 1's: the segment p -> o lies on p's line)
+  t0 = Clock::now();
+  const Eigen::Vector3d e1 = epipoles(r.F_used).e1;
+  const Eigen::Vector2d epipole1 =
+      e1.z() > 1e-12 ? Eigen::Vector2d(e1.head<2>() / e1.z()) : r.epipole;
+  ExtrapolationOptions eo;
+  eo.samples = o.extrapolation_samples;
+  eo.min_samples = o.extrapolation_min_samples;
+  eo.min_spread_px = o.extrapolation_min_spread_px;
+  eo.omega_min = r.omega_labels.front();
+  eo.omega_max = r.omega_labels.back();
+  r.omega_extrapolated =
+      extrapolateOmega(r.omega_sgm, r.delta, background, epipole1, eo, &r.extrapolated);
+  r.flow_extrapolated = flowFromOmega(field, r.omega_extrapolated);
+  r.seconds.extrapolation = since(t0);
+  r.status_text += "; extrapolated " + std::to_string(r.extrapolated);
+  if (!o.run_slanted_planes) return r;
+
+  // ---- 5. slanted planes
+  t0 = Clock::now();
+  std::vector<double> g_sorted = g_fwd;
+  const double depth_sign = percentile(g_sorted, 0.5) >= 0 ? 1.0 : -1.0;
+  const cv::Mat measured = r.omega_sgm == r.omega_sgm;  // not NaN
+  const SlantedPlaneResult planes = fitSlantedPlanes(image1, r.omega_extrapolated, measured,
+                                                     r.delta, background, depth_sign, o.planes);
+  r.omega_dense = planes.omega.clone();
+  // Planes may leave the label range where they extrapolate; keep omega < 1.
+  cv::min(r.omega_dense, r.omega_labels.back(), r.omega_dense);
+  r.omega_dense.setTo(kNaN, background == 0);
+  r.superpixels = planes.labels;
+  r.plane_stats = planes.stats;
+  r.flow_dense = flowFromOmega(field, r.omega_dense);
+  r.seconds.slanted_planes = since(t0);
+  std::ostringstream t2;
+  t2 << "; planes: " << planes.stats.superpixels << " superpixels, " << planes.stats.coplanar
+     << " coplanar / " << planes.stats.hinge << " hinge / " << planes.stats.occlusion
+     << " occlusion boundaries";
+  r.status_text += t2.str();
+  return r;
+}
+
+}  // namespace semantic_flow

@@ -1,0 +1,462 @@
+#include "semantic_flow/background/slanted_planes.h"
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <map>
+
+#include <Eigen/Dense>
+#include <opencv2/imgproc.hpp>
+#include <opencv2/ximgproc/slic.hpp>
+
+#include "semantic_flow/error.h"
+
+namespace semantic_flow {
+namespace {
+
+constexpr float kNaN = std::numeric_limits<float>::quiet_NaN();
+
+struct Superpixel {
+  std::vector<int> pixels;  // y * width + x
+  Eigen::Vector2d centre = Eigen::Vector2d::Zero();
+  Eigen::Vector3d lab = Eigen::Vector3d::Zero();
+  Eigen::Vector3d plane = Eigen::Vector3d::Zero();  // (A, B, C) about the centre
+  int data = 0;                                     // pixels with an omega
+};
+
+struct Pair {
+  int i = 0, j = 0;
+  std::vector<int> border;  // boundary pixels of both sides
+  BoundaryType type = BoundaryType::kCoplanar;
+  int occluder = -1;
+};
+
+class PlaneModel {
+ public:
+  PlaneModel(const cv::Mat& lab, const cv::Mat& omega, const cv::Mat& weight, const cv::Mat& delta,
+             cv::Mat labels, double depth_sign, const SlantedPlaneOptions& o)
+      : lab_(lab),
+        omega_(omega),
+        weight_(weight),
+        delta_(delta),
+        labels_(std::move(labels)),
+        sign_(depth_sign),
+        o_(o),
+        W_(omega.cols) {}
+
+  void run(SlantedPlaneStats& stats) {
+    rebuild();
+    initialisePlanes(stats);
+    for (int round = 0; round < o_.rounds; ++round) {
+      updateTypes();
+      for (int s = 0; s < o_.plane_sweeps; ++s) updatePlanes();
+      stats.moved_pixels += updateAssignments();
+      rebuild();
+      ++stats.rounds;
+    }
+    updateTypes();
+    for (int s = 0; s < o_.plane_sweeps; ++s) updatePlanes();
+    updateTypes();
+  }
+
+  void write(SlantedPlaneResult& out) const {
+    out.labels = labels_;
+    out.omega = cv::Mat(omega_.size(), CV_32F, cv::Scalar(kNaN));
+    for (size_t k = 0; k < sp_.size(); ++k) {
+      for (int idx : sp_[k].pixels)
+        out.omega.at<float>(idx / W_, idx % W_) =
+            static_cast<float>(eval(static_cast<int>(k), idx));
+      out.planes.push_back(sp_[k].plane);
+      out.centres.push_back(sp_[k].centre);
+    }
+    out.stats.superpixels = static_cast<int>(sp_.size());
+    for (const Pair& p : pairs_) {
+      SlantedPlaneBoundary b;
+      b.i = p.i;
+      b.j = p.j;
+      b.type = p.type;
+      b.occluder = p.occluder;
+      b.length = static_cast<int>(p.border.size());
+      out.boundaries.push_back(b);
+      if (p.type == BoundaryType::kCoplanar) ++out.stats.coplanar;
+      if (p.type == BoundaryType::kHinge) ++out.stats.hinge;
+      if (p.type == BoundaryType::kOcclusion) ++out.stats.occlusion;
+    }
+  }
+
+ private:
+  double eval(int k, int idx) const {
+    const Superpixel& s = sp_[static_cast<size_t>(k)];
+    return s.plane(0) * (idx % W_ - s.centre.x()) + s.plane(1) * (idx / W_ - s.centre.y()) +
+           s.plane(2);
+  }
+  float om(int idx) const { return omega_.at<float>(idx / W_, idx % W_); }
+  float dl(int idx) const {
+    const float d = delta_.at<float>(idx / W_, idx % W_);
+    return std::isfinite(d) ? d : 0.f;
+  }
+  float wt(int idx) const { return weight_.at<float>(idx / W_, idx % W_); }
+  Eigen::Vector3d coords(int k, int idx) const {
+    const Superpixel& s = sp_[static_cast<size_t>(k)];
+    return {idx % W_ - s.centre.x(), idx / W_ - s.centre.y(), 1.0};
+  }
+  double huber(double r) const {  // rho(r), px^2
+    const double t = o_.data_huber_px, a = std::abs(r);
+    return a <= t ? r * r : 2 * t * a - t * t;
+  }
+
+  // Pixel lists, centres, colour means and neighbour pairs from the labels; planes are
+  // re-expressed about the new centres.
+  void rebuild() {
+    int n = 0;
+    for (int y = 0; y < labels_.rows; ++y)
+      for (int x = 0; x < labels_.cols; ++x) n = std::max(n, labels_.at<int>(y, x) + 1);
+    std::vector<Superpixel> next(static_cast<size_t>(n));
+    for (int y = 0; y < labels_.rows; ++y) {
+      for (int x = 0; x < labels_.cols; ++x) {
+        const int k = labels_.at<int>(y, x);
+        if (k < 0) continue;
+        Superpixel& s = next[static_cast<size_t>(k)];
+        const int idx = y * W_ + x;
+        s.pixels.push_back(idx);
+        s.centre += Eigen::Vector2d(x, y);
+        const cv::Vec3b c = lab_.at<cv::Vec3b>(y, x);
+        s.lab += Eigen::Vector3d(c[0], c[1], c[2]);
+        s.data += std::isfinite(om(idx)) ? 1 : 0;
+      }
+    }
+    for (size_t k = 0; k < next.size(); ++k) {
+      Superpixel& s = next[k];
+      if (s.pixels.empty()) continue;
+      s.centre /= static_cast<double>(s.pixels.size());
+      s.lab /= static_cast<double>(s.pixels.size());
+      if (k < sp_.size()) {
+        const Superpixel& old = sp_[k];
+        s.plane = old.plane;
+        s.plane(2) += old.plane(0) * (s.centre.x() - old.centre.x()) +
+                      old.plane(1) * (s.centre.y() - old.centre.y());
+      }
+    }
+    sp_ = std::move(next);
+    // Pairs and their borders (4-neighbourhood), keeping the previous types.
+    std::map<std::pair<int, int>, Pair> old;
+    for (Pair& p : pairs_) old[{p.i, p.j}] = std::move(p);
+    std::map<std::pair<int, int>, Pair> now;
+    auto touch = [&](int a, int b, int ia, int ib) {
+      const int i = std::min(a, b), j = std::max(a, b);
+      Pair& p = now[{i, j}];
+      if (p.border.empty()) {
+        p.i = i;
+        p.j = j;
+        const auto it = old.find({i, j});
+        if (it != old.end()) {
+          p.type = it->second.type;
+          p.occluder = it->second.occluder;
+        }
+      }
+      p.border.push_back(ia);
+      p.border.push_back(ib);
+    };
+    for (int y = 0; y < labels_.rows; ++y) {
+      for (int x = 0; x < labels_.cols; ++x) {
+        const int a = labels_.at<int>(y, x);
+        if (a < 0) continue;
+        if (x + 1 < labels_.cols) {
+          const int b = labels_.at<int>(y, x + 1);
+          if (b >= 0 && b != a) touch(a, b, y * W_ + x, y * W_ + x + 1);
+        }
+        if (y + 1 < labels_.rows) {
+          const int b = labels_.at<int>(y + 1, x);
+          if (b >= 0 && b != a) touch(a, b, y * W_ + x, (y + 1) * W_ + x);
+        }
+      }
+    }
+    pairs_.clear();
+    neighbours_.assign(sp_.size(), {});
+    for (auto& kv : now) {
+      std::sort(kv.second.border.begin(), kv.second.border.end());
+      kv.second.border.erase(std::unique(kv.second.border.begin(), kv.second.border.end()),
+                             kv.second.border.end());
+      neighbours_[static_cast<size_t>(kv.second.i)].push_back(static_cast<int>(pairs_.size()));
+      neighbours_[static_cast<size_t>(kv.second.j)].push_back(static_cast<int>(pairs_.size()));
+      pairs_.push_back(std::move(kv.second));
+    }
+  }
+
+  // Robust data-only fits; superpixels without data take their neighbours' planes.
+  void initialisePlanes(SlantedPlaneStats& stats) {
+    std::vector<uint8_t> known(sp_.size(), 0);
+    for (size_t k = 0; k < sp_.size(); ++k) {
+      Superpixel& s = sp_[k];
+      s.plane.setZero();
+      if (s.data == 0) continue;
+      known[k] = 1;
+      double sum = 0;
+      int m = 0;
+      for (int idx : s.pixels)
+        if (std::isfinite(om(idx))) sum += om(idx), ++m;
+      s.plane(2) = sum / m;
+      for (int it = 0; it < 4; ++it) solve(static_cast<int>(k), false);
+    }
+    int empty = 0;
+    for (uint8_t v : known) empty += v ? 0 : 1;
+    stats.empty_superpixels = empty;
+    // Flood the known planes' values at the centres into the empty superpixels.
+    for (int pass = 0; pass < 1000 && empty > 0; ++pass) {
+      std::vector<uint8_t> next = known;
+      for (size_t k = 0; k < sp_.size(); ++k) {
+        if (known[k]) continue;
+        double sum = 0;
+        int m = 0;
+        for (int pi : neighbours_[k]) {
+          const Pair& p = pairs_[static_cast<size_t>(pi)];
+          const int other = p.i == static_cast<int>(k) ? p.j : p.i;
+          if (!known[static_cast<size_t>(other)]) continue;
+          const Superpixel& so = sp_[static_cast<size_t>(other)];
+          sum += so.plane(0) * (sp_[k].centre.x() - so.centre.x()) +
+                 so.plane(1) * (sp_[k].centre.y() - so.centre.y()) + so.plane(2);
+          ++m;
+        }
+        if (m > 0) {
+          sp_[k].plane = Eigen::Vector3d(0, 0, sum / m);
+          next[k] = 1;
+          --empty;
+        }
+      }
+      if (next == known) break;
+      known = std::move(next);
+    }
+  }
+
+  // One weighted least-squares update of superpixel k's plane: IRLS data term (weights from the
+  // current plane) and, with `pairs`, the coplanar / hinge couplings to its neighbours.
+  void solve(int k, bool pairs) {
+    Superpixel& s = sp_[static_cast<size_t>(k)];
+    Eigen::Matrix3d M = Eigen::Matrix3d::Zero();
+    Eigen::Vector3d v = Eigen::Vector3d::Zero();
+    const double t = o_.data_huber_px;
+    for (int idx : s.pixels) {
+      const float w0 = om(idx);
+      if (!std::isfinite(w0)) continue;
+      const double d = dl(idx);
+      const Eigen::Vector3d a = coords(k, idx);
+      const double r = d * (a.dot(s.plane) - w0);
+      const double irls = std::abs(r) <= t ? 1.0 : t / std::abs(r);
+      const double w = o_.lambda_data * wt(idx) * irls * d * d;
+      M += w * a * a.transpose();
+      v += w * w0 * a;
+    }
+    if (pairs) {
+      for (int pi : neighbours_[static_cast<size_t>(k)]) {
+        const Pair& p = pairs_[static_cast<size_t>(pi)];
+        if (p.type == BoundaryType::kOcclusion) continue;
+        const int other = p.i == k ? p.j : p.i;
+        auto add = [&](int idx, double scale) {
+          const double d = dl(idx);
+          const Eigen::Vector3d a = coords(k, idx);
+          M += scale * d * d * a * a.transpose();
+          v += scale * d * d * eval(other, idx) * a;
+        };
+        if (p.type == BoundaryType::kCoplanar) {
+          const Superpixel& so = sp_[static_cast<size_t>(other)];
+          const double scale =
+              o_.lambda_smooth / static_cast<double>(s.pixels.size() + so.pixels.size());
+          for (int idx : s.pixels) add(idx, scale);
+          for (int idx : so.pixels) add(idx, scale);
+        } else {
+          const double scale = o_.lambda_smooth / static_cast<double>(p.border.size());
+          for (int idx : p.border) add(idx, scale);
+        }
+      }
+    }
+    // A weak pull towards the current plane keeps under-determined systems (a row of pixels,
+    // no data and only occlusion neighbours) well posed.
+    const double eps = 1e-6 * std::max(M.trace(), 1e-9);
+    const Eigen::Vector3d reg(eps * 1e4, eps * 1e4, eps);
+    M.diagonal() += reg;
+    v += reg.cwiseProduct(s.plane);
+    const Eigen::Vector3d next = M.ldlt().solve(v);
+    if (next.allFinite()) s.plane = next;
+  }
+
+  void updatePlanes() {
+    for (size_t k = 0; k < sp_.size(); ++k) solve(static_cast<int>(k), true);
+  }
+
+  double pairResidual(const Pair& p, const std::vector<int>& pixels) const {
+    double sum = 0;
+    for (int idx : pixels) {
+      const double r = dl(idx) * (eval(p.i, idx) - eval(p.j, idx));
+      sum += r * r;
+    }
+    return pixels.empty() ? 0 : sum / static_cast<double>(pixels.size());
+  }
+
+  void updateTypes() {
+    for (Pair& p : pairs_) {
+      std::vector<int> both = sp_[static_cast<size_t>(p.i)].pixels;
+      const auto& pj = sp_[static_cast<size_t>(p.j)].pixels;
+      both.insert(both.end(), pj.begin(), pj.end());
+      const double e_cop = pairResidual(p, both);
+      const double e_hin = o_.lambda_hinge + pairResidual(p, p.border);
+      int i_front = 0;
+      for (int idx : p.border) i_front += sign_ * (eval(p.i, idx) - eval(p.j, idx)) > 0 ? 1 : 0;
+      const double frac_i = static_cast<double>(i_front) / std::max<size_t>(1, p.border.size());
+      const bool feasible = frac_i >= 0.9 || frac_i <= 0.1;
+      const double e_occ = o_.lambda_occlusion + (feasible ? 0.0 : o_.lambda_violation);
+      if (e_cop <= e_hin && e_cop <= e_occ) {
+        p.type = BoundaryType::kCoplanar;
+        p.occluder = -1;
+      } else if (e_hin <= e_occ) {
+        p.type = BoundaryType::kHinge;
+        p.occluder = -1;
+      } else {
+        p.type = BoundaryType::kOcclusion;
+        p.occluder = frac_i >= 0.5 ? p.i : p.j;
+      }
+    }
+  }
+
+  double pixelEnergy(int k, int idx, int x, int y) const {
+    const Superpixel& s = sp_[static_cast<size_t>(k)];
+    const cv::Vec3b c = lab_.at<cv::Vec3b>(y, x);
+    const Eigen::Vector3d dc = Eigen::Vector3d(c[0], c[1], c[2]) - s.lab;
+    const double S = o_.superpixel_size;
+    double e = o_.lambda_colour * dc.squaredNorm() / (o_.colour_scale * o_.colour_scale) +
+               o_.lambda_position * (Eigen::Vector2d(x, y) - s.centre).squaredNorm() / (S * S);
+    const float w0 = om(idx);
+    if (std::isfinite(w0)) {
+      const double t = o_.data_huber_px;
+      e += o_.lambda_data * wt(idx) * huber(dl(idx) * (eval(k, idx) - w0)) / (t * t);
+    }
+    int other = 0;
+    const int nx[4] = {x - 1, x + 1, x, x}, ny[4] = {y, y, y - 1, y + 1};
+    for (int q = 0; q < 4; ++q) {
+      if (nx[q] < 0 || ny[q] < 0 || nx[q] >= labels_.cols || ny[q] >= labels_.rows) continue;
+      const int l = labels_.at<int>(ny[q], nx[q]);
+      other += (l >= 0 && l != k) ? 1 : 0;
+    }
+    return e + o_.lambda_boundary * other;
+  }
+
+  int updateAssignments() {
+    std::vector<int> count(sp_.size());
+    for (size_t k = 0; k < sp_.size(); ++k) count[k] = static_cast<int>(sp_[k].pixels.size());
+    int moved = 0;
+    for (int y = 0; y < labels_.rows; ++y) {
+      for (int x = 0; x < labels_.cols; ++x) {
+        const int own = labels_.at<int>(y, x);
+        if (own < 0 || count[static_cast<size_t>(own)] <= 1) continue;
+        int cand[4], nc = 0;
+        const int nx[4] = {x - 1, x + 1, x, x}, ny[4] = {y, y, y - 1, y + 1};
+        for (int q = 0; q < 4; ++q) {
+          if (nx[q] < 0 || ny[q] < 0 || nx[q] >= labels_.cols || ny[q] >= labels_.rows) continue;
+          const int l = labels_.at<int>(ny[q], nx[q]);
+          if (l >= 0 && l != own && std::find(cand, cand + nc, l) == cand + nc) cand[nc++] = l;
+        }
+        if (nc == 0) continue;
+        const int idx = y * W_ + x;
+        double best = pixelEnergy(own, idx, x, y);
+        int best_k = own;
+        for (int c = 0; c < nc; ++c) {
+          const double e = pixelEnergy(cand[c], idx, x, y);
+          if (e < best) best = e, best_k = cand[c];
+        }
+        if (best_k != own) {
+          labels_.at<int>(y, x) = best_k;
+          --count[static_cast<size_t>(own)];
+          ++count[static_cast<size_t>(best_k)];
+          ++moved;
+        }
+      }
+    }
+    return moved;
+  }
+
+  cv::Mat lab_, omega_, weight_, delta_, labels_;
+  double sign_;
+  SlantedPlaneOptions o_;
+  int W_;
+  std::vector<Superpixel> sp_;
+  std::vector<Pair> pairs_;
+  std::vector<std::vector<int>> neighbours_;  // pair indices per superpixel
+};
+
+// SLIC on the whole Lab image (renumber() then restricts it to the region).
+cv::Mat initialSuperpixels(const cv::Mat& lab, const SlantedPlaneOptions& o) {
+  cv::Ptr<cv::ximgproc::SuperpixelSLIC> slic = cv::ximgproc::createSuperpixelSLIC(
+      lab, cv::ximgproc::SLIC, std::max(4, o.superpixel_size), o.slic_ruler);
+  slic->iterate(std::max(1, o.slic_iterations));
+  slic->enforceLabelConnectivity(25);
+  cv::Mat labels;
+  slic->getLabels(labels);
+  return labels;
+}
+
+cv::Mat renumber(const cv::Mat& labels, const cv::Mat& region) {
+  cv::Mat out(labels.size(), CV_32S, cv::Scalar(-1));
+  std::map<int, int> ids;
+  for (int y = 0; y < labels.rows; ++y) {
+    for (int x = 0; x < labels.cols; ++x) {
+      if (!region.at<uchar>(y, x)) continue;
+      const int l = labels.at<int>(y, x);
+      if (l < 0) continue;
+      const auto it = ids.emplace(l, static_cast<int>(ids.size())).first;
+      out.at<int>(y, x) = it->second;
+    }
+  }
+  return out;
+}
+
+}  // namespace
+
+SlantedPlaneResult fitSlantedPlanes(const cv::Mat& image, const cv::Mat& omega,
+                                    const cv::Mat& measured, const cv::Mat& delta,
+                                    const cv::Mat& region, double depth_sign,
+                                    const SlantedPlaneOptions& o, const cv::Mat& initial_labels) {
+  const cv::Size size = omega.size();
+  if (omega.type() != CV_32FC1 || delta.type() != CV_32FC1 || delta.size() != size ||
+      region.type() != CV_8UC1 || region.size() != size || image.size() != size ||
+      (image.type() != CV_8UC1 && image.type() != CV_8UC3) ||
+      (!measured.empty() && (measured.size() != size || measured.type() != CV_8UC1)) ||
+      (!initial_labels.empty() &&
+       (initial_labels.size() != size || initial_labels.type() != CV_32SC1))) {
+    throw Error(
+        "fitSlantedPlanes: inputs must share one size (omega, delta CV_32F; region, "
+        "measured CV_8U; image 8-bit grey or BGR; labels CV_32S)");
+  }
+  if (o.superpixel_size < 2 || o.data_huber_px <= 0 || o.rounds < 0 || o.plane_sweeps < 1) {
+    throw Error("fitSlantedPlanes: bad options");
+  }
+  cv::Mat bgr, lab;
+  if (image.channels() == 1) {
+    cv::cvtColor(image, bgr, cv::COLOR_GRAY2BGR);
+  } else {
+    bgr = image;
+  }
+  cv::cvtColor(bgr, lab, cv::COLOR_BGR2Lab);
+  cv::Mat weight(size, CV_32F, cv::Scalar(1.f));
+  if (!measured.empty()) weight.setTo(static_cast<float>(o.extrapolated_weight), measured == 0);
+  const cv::Mat labels =
+      renumber(initial_labels.empty() ? initialSuperpixels(lab, o) : initial_labels, region);
+  SlantedPlaneResult out;
+  if (cv::countNonZero(region) == 0) {
+    out.omega = cv::Mat(size, CV_32F, cv::Scalar(kNaN));
+    out.labels = labels;
+    return out;
+  }
+  PlaneModel model(lab, omega, weight, delta, labels, depth_sign >= 0 ? 1.0 : -1.0, o);
+  SlantedPlaneStats stats;
+  model.run(stats);
+  model.write(out);
+  const int cop = out.stats.coplanar, hin = out.stats.hinge, occ = out.stats.occlusion,
+            sps = out.stats.superpixels;
+  out.stats = stats;
+  out.stats.coplanar = cop;
+  out.stats.hinge = hin;
+  out.stats.occlusion = occ;
+  out.stats.superpixels = sps;
+  return out;
+}
+
+}  // namespace semantic_flow

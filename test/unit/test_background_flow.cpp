@@ -1,0 +1,308 @@
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <random>
+
+#include "semantic_flow/background/background_flow.h"
+#include "semantic_flow/error.h"
+#include "semantic_flow/geometry/epipolar.h"
+#include "semantic_flow/geometry/epipolar_lines.h"
+#include "semantic_flow/geometry/rigid_motion.h"
+
+namespace sf = semantic_flow;
+
+namespace {
+
+constexpr double kInf = 1e30;
+
+// A street canyon of planes in camera-1 coordinates (x right, y down, z forward): the road
+// y = 1.5, walls x = -5 and x = 6, a far wall z = 70. Frames 1 and 2 are rendered by ray casting
+// (no sky: every pixel has a depth), so flow, depth and omega are exact. The image is a
+// multi-octave value noise of the 3D point (SIFT finds blobs in it); the features are a smooth
+// random function of the 3D point, so corresponding pixels share features (as in
+// test_sgm_object_flow.cpp).
+struct Street {
+  cv::Size size{320, 120};
+  Eigen::Matrix3d K;
+  sf::RigidMotion motion;
+  int dim = 16;
+  std::vector<Eigen::Vector4d> freq;  // per channel (fx, fy, fz, phase)
+
+  explicit Street(const sf::RigidMotion& m) : motion(m) {
+    K << 180, 0, 159.5, 0, 180, 59.5, 0, 0, 1;
+    std::mt19937 rng(3);
+    std::uniform_real_distribution<double> u(-1, 1), ph(0, 6.28), lg(std::log(0.7), std::log(9.0));
+    for (int c = 0; c < dim; ++c) {
+      Eigen::Vector3d d(u(rng), u(rng), u(rng));
+      d = d.normalized() * std::exp(lg(rng));
+      freq.emplace_back(d.x(), d.y(), d.z(), ph(rng));
+    }
+  }
+  // Nearest hit of o + s v, s > 0, with the planes.
+  static Eigen::Vector3d cast(const Eigen::Vector3d& o, const Eigen::Vector3d& v) {
+    double best = kInf;
+    auto plane = [&](int axis, double value) {
+      if (std::abs(v(axis)) < 1e-12) return;
+      const double s = (value - o(axis)) / v(axis);
+      if (s > 1e-9 && s < best) best = s;
+    };
+    plane(1, 1.5);
+    plane(0, -5.0);
+    plane(0, 6.0);
+    plane(2, 70.0);
+    return o + best * v;
+  }
+  Eigen::Vector3d hit1(double x, double y) const {
+    return cast(Eigen::Vector3d::Zero(), K.inverse() * Eigen::Vector3d(x, y, 1));
+  }
+  Eigen::Vector3d hit2(double x, double y) const {
+    const sf::RigidMotion back = motion.inverse();
+    return cast(back.t, back.R * (K.inverse() * Eigen::Vector3d(x, y, 1)));
+  }
+  static double hash(int x, int y, int z, int octave) {
+    uint32_t h = static_cast<uint32_t>(x) * 73856093u ^ static_cast<uint32_t>(y) * 19349663u ^
+                 static_cast<uint32_t>(z) * 83492791u ^ static_cast<uint32_t>(octave) * 2654435761u;
+    h ^= h >> 13;
+    h *= 0x5bd1e995u;
+    h ^= h >> 15;
+    return (h & 0xffff) / 65535.0;
+  }
+  static double noise(const Eigen::Vector3d& p, int octave) {
+    const Eigen::Vector3d f(std::floor(p.x()), std::floor(p.y()), std::floor(p.z()));
+    Eigen::Vector3d t = p - f;
+    for (int i = 0; i < 3; ++i) t(i) = t(i) * t(i) * (3 - 2 * t(i));
+    double v = 0;
+    for (int c = 0; c < 8; ++c) {
+      const int dx = c & 1, dy = (c >> 1) & 1, dz = (c >> 2) & 1;
+      const double w =
+          (dx ? t.x() : 1 - t.x()) * (dy ? t.y() : 1 - t.y()) * (dz ? t.z() : 1 - t.z());
+      v += w * hash(static_cast<int>(f.x()) + dx, static_cast<int>(f.y()) + dy,
+                    static_cast<int>(f.z()) + dz, octave);
+    }
+    return v;
+  }
+  static uchar intensity(const Eigen::Vector3d& X) {
+    double v = 0.5 * noise(X / 0.15, 0) + 0.3 * noise(X / 0.5, 1) + 0.2 * noise(X / 2.0, 2);
+    return cv::saturate_cast<uchar>(40 + 180 * v);
+  }
+  cv::Mat image(bool second) const {
+    cv::Mat im(size, CV_8U);
+    for (int y = 0; y < size.height; ++y)
+      for (int x = 0; x < size.width; ++x)
+        im.at<uchar>(y, x) = intensity(second ? hit2(x, y) : hit1(x, y));
+    return im;
+  }
+  sf::FeatureMap features(bool second) const {
+    sf::FeatureMap f(size.width, size.height, dim);
+    for (int y = 0; y < size.height; ++y) {
+      for (int x = 0; x < size.width; ++x) {
+        const Eigen::Vector3d X = second ? hit2(x, y) : hit1(x, y);
+        float* out = f.at(x, y);
+        for (int c = 0; c < dim; ++c)
+          out[c] = static_cast<float>(std::sin(freq[c].head<3>().dot(X) + freq[c](3)) / 4.0);
+      }
+    }
+    return f;
+  }
+  Eigen::Vector2d project2(int x, int y) const {
+    const Eigen::Vector3d p = K * motion.apply(hit1(x, y));
+    return p.head<2>() / p.z();
+  }
+  cv::Vec2f trueFlow(int x, int y) const {
+    const Eigen::Vector2d q = project2(x, y);
+    return cv::Vec2f(static_cast<float>(q.x() - x), static_cast<float>(q.y() - y));
+  }
+  bool inView2(int x, int y) const {
+    const Eigen::Vector2d q = project2(x, y);
+    return q.x() >= 0 && q.y() >= 0 && q.x() <= size.width - 1 && q.y() <= size.height - 1;
+  }
+  // omega = -t_z / Z' with Z' the depth of R X (see epipolar_lines.h: p' - o' = (q - o') /
+  // (1 - omega) for q the de-rotated point).
+  float trueOmega(int x, int y) const {
+    const Eigen::Vector3d Y = motion.R * hit1(x, y);
+    return static_cast<float>(-motion.t.z() / Y.z());
+  }
+  cv::Mat omegaMap() const {
+    cv::Mat w(size, CV_32F);
+    for (int y = 0; y < size.height; ++y)
+      for (int x = 0; x < size.width; ++x) w.at<float>(y, x) = trueOmega(x, y);
+    return w;
+  }
+  Eigen::Matrix3d F() const { return sf::fundamentalFromMotion(K, motion); }
+};
+
+sf::RigidMotion forwardDrive() {
+  return sf::RigidMotion(sf::rotationY(0.01) * sf::rotationX(-0.004),
+                         Eigen::Vector3d(0.03, 0.0, -1.0));
+}
+
+// Share (%) of `region` pixels (with flow in view) whose estimate is invalid or off by > 3 px.
+struct Score {
+  double fl = 0, density = 0;
+};
+Score score(const Street& s, const sf::FlowField& est, const cv::Mat& region, bool only_valid) {
+  int n = 0, valid = 0, bad = 0;
+  for (int y = 0; y < s.size.height; ++y) {
+    for (int x = 0; x < s.size.width; ++x) {
+      if (!region.at<uchar>(y, x) || !s.inView2(x, y)) continue;
+      ++n;
+      const bool v = est.valid.at<uchar>(y, x) != 0;
+      valid += v;
+      if (!v) {
+        bad += only_valid ? 0 : 1;
+        continue;
+      }
+      bad += cv::norm(est.flow.at<cv::Vec2f>(y, x) - s.trueFlow(x, y)) > 3.0;
+    }
+  }
+  Score r;
+  r.density = 100.0 * valid / std::max(1, n);
+  r.fl = 100.0 * bad / std::max(1, only_valid ? valid : n);
+  return r;
+}
+
+}  // namespace
+
+TEST(BackgroundFlow, OmegaFlowOmegaRoundTripOnExactGeometry) {
+  const Street s(forwardDrive());
+  const sf::EpipolarLineField field(s.F(), s.size, s.K);
+  ASSERT_FALSE(field.epipoleAtInfinity());
+  const cv::Mat omega = s.omegaMap();
+  const sf::FlowField flow = sf::flowFromOmega(field, omega);
+  const cv::Mat all(s.size, CV_8U, cv::Scalar(255));
+  double worst_flow = 0, worst_omega = 0;
+  sf::FlowField truth(cv::Mat(s.size, CV_32FC2), all.clone());
+  for (int y = 0; y < s.size.height; ++y)
+    for (int x = 0; x < s.size.width; ++x) truth.flow.at<cv::Vec2f>(y, x) = s.trueFlow(x, y);
+  const cv::Mat omega_back = sf::omegaFromFlow(field, truth);
+  for (int y = 0; y < s.size.height; ++y) {
+    for (int x = 0; x < s.size.width; ++x) {
+      ASSERT_TRUE(flow.valid.at<uchar>(y, x));
+      worst_flow = std::max(worst_flow, cv::norm(flow.flow.at<cv::Vec2f>(y, x) - s.trueFlow(x, y)));
+      // Compare omegas as what they mean in pixels: delta * |omega error|.
+      const double d = field.delta(Eigen::Vector2d(x, y));
+      worst_omega =
+          std::max(worst_omega, d * std::abs(omega_back.at<float>(y, x) - omega.at<float>(y, x)));
+    }
+  }
+  EXPECT_LT(worst_flow, 0.05);   // omega -> flow is the exact geometry
+  EXPECT_LT(worst_omega, 0.05);  // flow -> omega inverts it
+}
+
+TEST(BackgroundFlow, ExtrapolationRecoversAPlane) {
+  const Street s(forwardDrive());
+  const sf::EpipolarLineField field(s.F(), s.size, s.K);
+  const cv::Mat truth = s.omegaMap();
+  cv::Mat delta(s.size, CV_32F);
+  for (int y = 0; y < s.size.height; ++y)
+    for (int x = 0; x < s.size.width; ++x)
+      delta.at<float>(y, x) = static_cast<float>(field.delta(Eigen::Vector2d(x, y)));
+  // The road only (y > horizon + 10, 1 m or more from the walls: next to a wall the segment to
+  // the epipole runs along the wall's foot, with too few road samples); remove the bottom rows and
+  // the bottom-left corner -- what leaves the view when driving forward -- and a "car" in the
+  // middle, which the extrapolation must skip (foreground, its omega is garbage).
+  cv::Mat road = cv::Mat::zeros(s.size, CV_8U);
+  for (int y = 70; y < s.size.height; ++y)
+    for (int x = 0; x < s.size.width; ++x)
+      road.at<uchar>(y, x) =
+          std::abs(s.hit1(x, y).y() - 1.5) < 1e-9 && std::abs(s.hit1(x, y).x()) < 4 ? 255 : 0;
+  cv::Mat omega(s.size, CV_32F, cv::Scalar(std::nanf("")));
+  truth.copyTo(omega, road);
+  cv::Mat missing = cv::Mat::zeros(s.size, CV_8U);
+  missing(cv::Rect(0, 100, s.size.width, 20)).setTo(255);
+  missing(cv::Rect(0, 80, 90, 40)).setTo(255);
+  omega.setTo(std::nanf(""), missing);
+  cv::Mat background = road.clone();
+  background(cv::Rect(150, 85, 40, 12)).setTo(0);
+  omega(cv::Rect(150, 85, 40, 12)).setTo(0.9f);  // foreground: must not be used
+  const Eigen::Vector3d e1 = sf::epipoles(s.F()).e1;
+  sf::ExtrapolationOptions o;
+  int filled = 0;
+  const cv::Mat out =
+      sf::extrapolateOmega(omega, delta, background, e1.head<2>() / e1.z(), o, &filled);
+  int n = 0;
+  double worst = 0, sum = 0;
+  for (int y = 0; y < s.size.height; ++y) {
+    for (int x = 0; x < s.size.width; ++x) {
+      // Pixels within 0.5 m of the region's side edges may have too few samples on their
+      // segment (it runs along the edge, which also points to the vanishing point).
+      if (!missing.at<uchar>(y, x) || !background.at<uchar>(y, x) ||
+          std::abs(s.hit1(x, y).x()) > 3.5) {
+        continue;
+      }
+      ++n;
+      ASSERT_TRUE(std::isfinite(out.at<float>(y, x))) << x << "," << y;
+      // Error as disparity in pixels.
+      const double w = out.at<float>(y, x), t = truth.at<float>(y, x), d = delta.at<float>(y, x);
+      const double e = std::abs(sf::disparityFromOmega(d, w) - sf::disparityFromOmega(d, t));
+      worst = std::max(worst, e);
+      sum += e;
+    }
+  }
+  EXPECT_GE(filled, n);
+  EXPECT_GT(n, 2000);
+  // A plane's omega is affine in delta along each line; what remains is the samples' rounding
+  // to pixels off the exact line (up to 0.5 px across it), amplified by extrapolating over
+  // tens of pixels.
+  EXPECT_LT(sum / n, 0.15);
+  EXPECT_LT(worst, 1.0);
+  // Measured pixels are kept.
+  EXPECT_EQ(out.at<float>(75, 200), truth.at<float>(75, 200));
+}
+
+TEST(BackgroundFlow, SgmExtrapolationAndPlanesOnAStreet) {
+  const Street s(forwardDrive());
+  cv::Mat foreground = cv::Mat::zeros(s.size, CV_8U);
+  foreground(cv::Rect(200, 60, 40, 25)).setTo(255);  // an "instance": excluded everywhere
+  const cv::Mat background = foreground == 0;
+  const sf::BackgroundFlowResult r = sf::estimateBackgroundFlow(
+      s.image(false), s.image(true), s.features(false), s.features(true), foreground, s.K, true);
+  ASSERT_EQ(r.status, sf::BackgroundStatus::kOk) << r.status_text;
+  EXPECT_GT(r.sift_matches, 50);
+  EXPECT_TRUE(r.has_essential);
+  // The epipole is where the translation points.
+  const Eigen::Vector3d e = s.K * s.motion.t;
+  // (~190 SIFT matches on a 320 x 120 image determine it to a few pixels.)
+  EXPECT_LT((r.epipole - e.head<2>() / e.z()).norm(), 6.0) << r.status_text;
+  // Nothing on the foreground.
+  EXPECT_EQ(cv::countNonZero(r.flow_dense.valid & foreground), 0);
+  const Score sgm = score(s, r.flow_sgm, background, true);
+  const Score ext = score(s, r.flow_extrapolated, background, false);
+  const Score dense = score(s, r.flow_dense, background, false);
+  std::cout << "SGM: Fl " << sgm.fl << " % of " << sgm.density << " %; + extrapolation: Fl "
+            << ext.fl << " %, density " << ext.density << " %; + planes: Fl " << dense.fl
+            << " %, density " << dense.density << " %\n";
+  EXPECT_LT(sgm.fl, 2.0) << r.status_text;
+  EXPECT_GT(sgm.density, 60.0) << r.status_text;
+  EXPECT_GT(ext.density, sgm.density);
+  EXPECT_LT(ext.fl, 3.0) << r.status_text;
+  EXPECT_GT(dense.density, 99.0);
+  EXPECT_LT(dense.fl, 3.0) << r.status_text;
+}
+
+TEST(BackgroundFlow, PureRotationIsDegenerateAndUsesTheHomography) {
+  const Street s(
+      sf::RigidMotion(sf::rotationY(0.02) * sf::rotationX(0.005), Eigen::Vector3d::Zero()));
+  const sf::BackgroundFlowResult r = sf::estimateBackgroundFlow(
+      s.image(false), s.image(true), s.features(false), s.features(true), cv::Mat(), s.K, false);
+  ASSERT_EQ(r.status, sf::BackgroundStatus::kDegenerate) << r.status_text;
+  EXPECT_NE(r.status_text.find("homography"), std::string::npos);
+  const cv::Mat all(s.size, CV_8U, cv::Scalar(255));
+  const Score dense = score(s, r.flow_dense, all, false);
+  EXPECT_GT(dense.density, 99.0);
+  EXPECT_LT(dense.fl, 0.5);
+  EXPECT_TRUE(cv::countNonZero(r.omega_dense == r.omega_dense) == 0);  // no omega: all NaN
+}
+
+TEST(BackgroundFlow, BadInputsThrow) {
+  const Street s(forwardDrive());
+  const sf::FeatureMap f = s.features(false);
+  const cv::Mat im = s.image(false);
+  EXPECT_THROW(sf::estimateBackgroundFlow(im, cv::Mat(10, 10, CV_8U), f, f, cv::Mat(), s.K, false),
+               sf::Error);
+  EXPECT_THROW(
+      sf::estimateBackgroundFlow(im, im, sf::FeatureMap(10, 10, 4), f, cv::Mat(), s.K, false),
+      sf::Error);
+  EXPECT_THROW(sf::estimateBackgroundFlow(im, im, f, f, cv::Mat(5, 5, CV_8U), s.K, false),
+               sf::Error);
+}
