@@ -1,0 +1,471 @@
+#include "semantic_flow/geometry/fundamental_estimation.h"
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <numeric>
+#include <random>
+#include <sstream>
+
+#include <Eigen/SVD>
+#include <opencv2/calib3d.hpp>
+
+#include "semantic_flow/error.h"
+#include "semantic_flow/geometry/epipolar.h"
+
+namespace semantic_flow {
+
+namespace {
+
+constexpr int kSampleSize = 8;
+
+struct Matches {
+  std::vector<Eigen::Vector2d> p1, p2;
+  size_t size() const { return p1.size(); }
+};
+
+Matches convertMatches(const std::vector<cv::Point2f>& p1, const std::vector<cv::Point2f>& p2,
+                       const char* who) {
+  if (p1.size() != p2.size()) {
+    std::ostringstream s;
+    s << who << ": " << p1.size() << " points in image 1 but " << p2.size() << " in image 2";
+    throw Error(s.str());
+  }
+  Matches m;
+  m.p1.reserve(p1.size());
+  m.p2.reserve(p2.size());
+  for (size_t i = 0; i < p1.size(); ++i) {
+    if (!std::isfinite(p1[i].x) || !std::isfinite(p1[i].y) || !std::isfinite(p2[i].x) ||
+        !std::isfinite(p2[i].y)) {
+      throw Error(std::string(who) + ": non-finite coordinate in match " + std::to_string(i));
+    }
+    m.p1.emplace_back(p1[i].x, p1[i].y);
+    m.p2.emplace_back(p2[i].x, p2[i].y);
+  }
+  return m;
+}
+
+void checkOptions(const FundamentalOptions& o, const char* who) {
+  const bool ok =
+      o.min_matches >= kSampleSize && o.inlier_threshold_px > 0 && o.confidence > 0 &&
+      o.confidence < 1 && o.min_iterations >= 1 && o.max_iterations >= o.min_iterations &&
+      o.max_scoring_matches >= 0 && o.min_median_motion_px >= 0 && o.min_spread_px >= 0 &&
+      o.homography_threshold_px > 0 && o.min_inlier_ratio >= 0 && o.min_inlier_ratio <= 1;
+  if (!ok) {
+    throw Error(std::string(who) +
+                ": invalid options (need min_matches >= 8, thresholds > 0, 0 < confidence < 1, "
+                "1 <= min_iterations <= max_iterations, 0 <= min_inlier_ratio <= 1)");
+  }
+}
+
+double median(std::vector<double> v) {
+  if (v.empty()) return 0;
+  const auto mid = v.begin() + static_cast<std::ptrdiff_t>(v.size() / 2);
+  std::nth_element(v.begin(), mid, v.end());
+  return *mid;
+}
+
+// sqrt of the smallest eigenvalue of the points' 2x2 covariance: the spread across the
+// principal direction (0 for collinear points).
+double minorSpread(const std::vector<Eigen::Vector2d>& p) {
+  Eigen::Vector2d mean = Eigen::Vector2d::Zero();
+  for (const auto& q : p) mean += q;
+  mean /= static_cast<double>(p.size());
+  Eigen::Matrix2d cov = Eigen::Matrix2d::Zero();
+  for (const auto& q : p) cov += (q - mean) * (q - mean).transpose();
+  cov /= static_cast<double>(p.size());
+  // Smallest eigenvalue of the symmetric 2x2 matrix, in closed form.
+  const double half_trace = 0.5 * (cov(0, 0) + cov(1, 1));
+  const double half_diff = 0.5 * (cov(0, 0) - cov(1, 1));
+  const double lambda_min = half_trace - std::hypot(half_diff, cov(0, 1));
+  return std::sqrt(std::max(0.0, lambda_min));
+}
+
+// The checks that need no model. Returns false (with status and reason set) on failure.
+bool precheck(const Matches& m, const FundamentalOptions& o, EpipolarFit* fit) {
+  fit->num_matches = static_cast<int>(m.size());
+  fit->inliers.assign(m.size(), 0);
+  std::ostringstream s;
+  if (static_cast<int>(m.size()) < o.min_matches) {
+    s << m.size() << " matches, need at least " << o.min_matches;
+    fit->status = FitStatus::TooFewMatches;
+    fit->reason = s.str();
+    return false;
+  }
+  std::vector<double> motion(m.size());
+  for (size_t i = 0; i < m.size(); ++i) motion[i] = (m.p2[i] - m.p1[i]).norm();
+  const double med_motion = median(motion);
+  if (med_motion < o.min_median_motion_px) {
+    s << "no motion: median flow " << med_motion << " px < " << o.min_median_motion_px << " px";
+    fit->status = FitStatus::Degenerate;
+    fit->reason = s.str();
+    return false;
+  }
+  const double spread = std::min(minorSpread(m.p1), minorSpread(m.p2));
+  if (spread < o.min_spread_px) {
+    s << "points (nearly) collinear: spread across the line " << spread << " px < "
+      << o.min_spread_px << " px";
+    fit->status = FitStatus::Degenerate;
+    fit->reason = s.str();
+    return false;
+  }
+  return true;
+}
+
+// Hartley's normalisation: centroid to the origin, mean distance sqrt(2).
+Eigen::Matrix3d normalizer(const std::vector<Eigen::Vector2d>& p) {
+  Eigen::Vector2d c = Eigen::Vector2d::Zero();
+  for (const auto& q : p) c += q;
+  c /= static_cast<double>(p.size());
+  double mean_dist = 0;
+  for (const auto& q : p) mean_dist += (q - c).norm();
+  mean_dist /= static_cast<double>(p.size());
+  const double s = mean_dist > 0 ? std::sqrt(2.0) / mean_dist : 1.0;
+  Eigen::Matrix3d T;
+  T << s, 0, -s * c.x(), 0, s, -s * c.y(), 0, 0, 1;
+  return T;
+}
+
+// Draws kSampleSize distinct indices of [0, n).
+void drawSample(std::mt19937_64& rng, size_t n, size_t* idx) {
+  std::uniform_int_distribution<size_t> pick(0, n - 1);
+  for (int k = 0; k < kSampleSize; ++k) {
+    bool fresh;
+    do {
+      idx[k] = pick(rng);
+      fresh = std::find(idx, idx + k, idx[k]) == idx + k;
+    } while (!fresh);
+  }
+}
+
+void scoreAll(const Eigen::Matrix3d& F, const Matches& m, const FundamentalOptions& o,
+              EpipolarFit* fit) {
+  const std::vector<double> err = squaredEpipolarErrors(F, m.p1, m.p2);
+  const double thr2 = o.inlier_threshold_px * o.inlier_threshold_px;
+  fit->F = F;
+  fit->inliers.assign(m.size(), 0);
+  fit->num_inliers = 0;
+  double sum = 0;
+  for (size_t i = 0; i < m.size(); ++i) {
+    if (err[i] <= thr2) {
+      fit->inliers[i] = 1;
+      ++fit->num_inliers;
+      sum += err[i];
+    }
+  }
+  fit->median_sq_error = median(err);
+  fit->truncated_cost = 0;
+  for (double e : err) fit->truncated_cost += std::min(e, thr2);
+  fit->inlier_rms_px = fit->num_inliers ? std::sqrt(sum / fit->num_inliers) : 0;
+}
+
+cv::Mat toCv(const Eigen::Matrix3d& M);
+Eigen::Matrix3d fromCv(const cv::Mat& M);
+
+// BadFit / Degenerate decisions on a scored model; sets Ok when everything passes.
+void finalChecks(const Matches& m, const FundamentalOptions& o, EpipolarFit* fit) {
+  std::ostringstream s;
+  const double ratio = static_cast<double>(fit->num_inliers) / static_cast<double>(m.size());
+  if (ratio < o.min_inlier_ratio || fit->num_inliers < o.min_matches) {
+    s << "bad fit: " << fit->num_inliers << " of " << m.size() << " matches within "
+      << o.inlier_threshold_px << " px of their epipolar lines (need " << o.min_inlier_ratio * 100
+      << " % and " << o.min_matches << ")";
+    fit->status = FitStatus::BadFit;
+    fit->reason = s.str();
+    return;
+  }
+  if (o.homography_inlier_fraction > 0 && o.homography_inlier_fraction <= 1) {
+    std::vector<cv::Point2f> q1, q2;
+    for (size_t i = 0; i < m.size(); ++i) {
+      if (!fit->inliers[i]) continue;
+      q1.emplace_back(static_cast<float>(m.p1[i].x()), static_cast<float>(m.p1[i].y()));
+      q2.emplace_back(static_cast<float>(m.p2[i].x()), static_cast<float>(m.p2[i].y()));
+    }
+    cv::Mat mask;
+    const cv::Mat H =
+        cv::findHomography(q1, q2, cv::RANSAC, o.homography_threshold_px, mask, 2000, 0.995);
+    // OpenCV's mask is that of the RANSAC sample, before its final refinement; a noisy
+    // 4-point sample undercounts, so count the refined homography's inliers again.
+    fit->homography_inliers = 0;
+    if (!H.empty()) {
+      const Eigen::Matrix3d He = fromCv(H);
+      const double thr2 = o.homography_threshold_px * o.homography_threshold_px;
+      for (size_t i = 0; i < q1.size(); ++i) {
+        const Eigen::Vector3d x = He * Eigen::Vector3d(q1[i].x, q1[i].y, 1.0);
+        if (!(std::abs(x.z()) > 1e-12)) continue;
+        const Eigen::Vector2d d = x.hnormalized() - Eigen::Vector2d(q2[i].x, q2[i].y);
+        fit->homography_inliers += d.squaredNorm() <= thr2;
+      }
+    }
+    if (fit->homography_inliers >= o.homography_inlier_fraction * fit->num_inliers) {
+      s << "degenerate: a homography explains " << fit->homography_inliers << " of the "
+        << fit->num_inliers << " inliers (no translation, or a planar object)";
+      fit->status = FitStatus::Degenerate;
+      fit->reason = s.str();
+      return;
+    }
+  }
+  fit->status = FitStatus::Ok;
+  fit->reason.clear();
+}
+
+void toSubset(const Matches& m, const std::vector<size_t>& idx, std::vector<Eigen::Vector2d>* a,
+              std::vector<Eigen::Vector2d>* b) {
+  a->clear();
+  b->clear();
+  for (size_t i : idx) {
+    a->push_back(m.p1[i]);
+    b->push_back(m.p2[i]);
+  }
+}
+
+cv::Mat toCv(const Eigen::Matrix3d& M) {
+  cv::Mat out(3, 3, CV_64F);
+  for (int r = 0; r < 3; ++r) {
+    for (int c = 0; c < 3; ++c) out.at<double>(r, c) = M(r, c);
+  }
+  return out;
+}
+
+Eigen::Matrix3d fromCv(const cv::Mat& M) {
+  Eigen::Matrix3d out;
+  for (int r = 0; r < 3; ++r) {
+    for (int c = 0; c < 3; ++c) out(r, c) = M.at<double>(r, c);
+  }
+  return out;
+}
+
+}  // namespace
+
+const char* toString(FitStatus status) {
+  switch (status) {
+    case FitStatus::Ok:
+      return "ok";
+    case FitStatus::TooFewMatches:
+      return "too_few_matches";
+    case FitStatus::Degenerate:
+      return "degenerate";
+    case FitStatus::BadFit:
+      return "bad_fit";
+  }
+  return "unknown";
+}
+
+std::vector<double> squaredEpipolarErrors(const Eigen::Matrix3d& F,
+                                          const std::vector<Eigen::Vector2d>& p1,
+                                          const std::vector<Eigen::Vector2d>& p2) {
+  std::vector<double> err(p1.size());
+  for (size_t i = 0; i < p1.size(); ++i) {
+    const double d = symmetricEpipolarDistance(F, p1[i], p2[i]);
+    err[i] = d * d;
+  }
+  return err;
+}
+
+// eightPoint with optional Sampson weights from a previous estimate `prior`.
+static bool weightedEightPoint(const std::vector<Eigen::Vector2d>& p1,
+                               const std::vector<Eigen::Vector2d>& p2, const Eigen::Matrix3d* prior,
+                               Eigen::Matrix3d* F) {
+  if (p1.size() != p2.size() || p1.size() < static_cast<size_t>(kSampleSize)) {
+    throw Error("eightPoint: need two equally long lists of at least 8 points");
+  }
+  const Eigen::Matrix3d T1 = normalizer(p1), T2 = normalizer(p2);
+  // x2^T F x1 = sum_ij x2_i F_ij x1_j: one row of A per match, F row-major. The normal
+  // equations A^T A are well conditioned on normalised coordinates and keep this O(n).
+  Eigen::Matrix<double, 9, 9> AtA = Eigen::Matrix<double, 9, 9>::Zero();
+  for (size_t i = 0; i < p1.size(); ++i) {
+    const Eigen::Vector3d a = T1 * p1[i].homogeneous();
+    const Eigen::Vector3d b = T2 * p2[i].homogeneous();
+    Eigen::Matrix<double, 9, 1> row;
+    row << b.x() * a.x(), b.x() * a.y(), b.x(), b.y() * a.x(), b.y() * a.y(), b.y(), a.x(), a.y(),
+        1.0;
+    double w = 1.0;
+    if (prior) {
+      // Sampson weighting: the algebraic residual x2^T F x1 divided by its first-order standard
+      // deviation (in pixels) under the previous estimate, so the least squares approximate
+      // the geometric error instead of favouring points far from the image centre.
+      const Eigen::Vector3d l2 = *prior * p1[i].homogeneous();
+      const Eigen::Vector3d l1 = prior->transpose() * p2[i].homogeneous();
+      const double den = l2.head<2>().squaredNorm() + l1.head<2>().squaredNorm();
+      if (!(den > 0)) continue;
+      // The row lives in normalised coordinates: x2n^T Fn x1n = s * x2^T F x1 for one global
+      // scale s, which does not change the minimiser; the weight is 1 / den.
+      w = 1.0 / den;
+    }
+    AtA.noalias() += w * row * row.transpose();
+  }
+  // AtA is symmetric PSD, so its SVD is its eigendecomposition (JacobiSVD: accurate at this
+  // size, and unlike SelfAdjointEigenSolver free of GCC 12's AVX-512 false warnings).
+  const Eigen::JacobiSVD<Eigen::Matrix<double, 9, 9>> svd9(AtA, Eigen::ComputeFullV);
+  const auto& ev = svd9.singularValues();  // descending, = squared singular values of A
+  // A second (near-)null direction means the matches do not pin F down.
+  if (!(ev(0) > 0) || ev(7) <= 1e-12 * ev(0)) return false;
+  const Eigen::Matrix<double, 9, 1> f = svd9.matrixV().col(8);
+  Eigen::Matrix3d Fn;
+  Fn << f(0), f(1), f(2), f(3), f(4), f(5), f(6), f(7), f(8);
+  Eigen::JacobiSVD<Eigen::Matrix3d> svd(Fn, Eigen::ComputeFullU | Eigen::ComputeFullV);
+  Eigen::Vector3d s = svd.singularValues();
+  s(2) = 0;
+  const Eigen::Matrix3d F2 = svd.matrixU() * s.asDiagonal() * svd.matrixV().transpose();
+  const Eigen::Matrix3d out = T2.transpose() * F2 * T1;
+  const double n = out.norm();
+  if (!(n > 0) || !std::isfinite(n)) return false;
+  *F = out / n;
+  return true;
+}
+
+bool eightPoint(const std::vector<Eigen::Vector2d>& p1, const std::vector<Eigen::Vector2d>& p2,
+                Eigen::Matrix3d* F) {
+  return weightedEightPoint(p1, p2, nullptr, F);
+}
+
+EpipolarFit estimateFundamental(const std::vector<cv::Point2f>& p1_in,
+                                const std::vector<cv::Point2f>& p2_in,
+                                const FundamentalOptions& o) {
+  checkOptions(o, "estimateFundamental");
+  const Matches m = convertMatches(p1_in, p2_in, "estimateFundamental");
+  EpipolarFit fit;
+  if (!precheck(m, o, &fit)) return fit;
+  const size_t n = m.size();
+  std::mt19937_64 rng(o.seed);
+
+  // A fixed random subset ranks the hypotheses (all matches when small enough).
+  std::vector<size_t> all(n);
+  std::iota(all.begin(), all.end(), size_t{0});
+  std::vector<size_t> scoring = all;
+  if (o.max_scoring_matches > 0 && n > static_cast<size_t>(o.max_scoring_matches)) {
+    std::shuffle(scoring.begin(), scoring.end(), rng);
+    scoring.resize(static_cast<size_t>(o.max_scoring_matches));
+  }
+  std::vector<Eigen::Vector2d> s1, s2, h1(kSampleSize), h2(kSampleSize);
+  toSubset(m, scoring, &s1, &s2);
+  const double thr2 = o.inlier_threshold_px * o.inlier_threshold_px;
+
+  Eigen::Matrix3d best_F = Eigen::Matrix3d::Zero();
+  double best_median = std::numeric_limits<double>::infinity();
+  int needed = o.max_iterations, degenerate_samples = 0;
+  size_t idx[kSampleSize];
+  for (fit.iterations = 0; fit.iterations < needed; ++fit.iterations) {
+    drawSample(rng, n, idx);
+    for (int k = 0; k < kSampleSize; ++k) {
+      h1[k] = m.p1[idx[k]];
+      h2[k] = m.p2[idx[k]];
+    }
+    Eigen::Matrix3d F;
+    if (!eightPoint(h1, h2, &F)) {
+      ++degenerate_samples;
+      continue;
+    }
+    const std::vector<double> err = squaredEpipolarErrors(F, s1, s2);
+    const double med = median(err);
+    if (med >= best_median) continue;
+    best_median = med;
+    best_F = F;
+    const double w = static_cast<double>(std::count_if(err.begin(), err.end(),
+                                                       [thr2](double e) { return e <= thr2; })) /
+                     static_cast<double>(err.size());
+    const double p_good = std::pow(w, kSampleSize);
+    double n_needed = o.max_iterations;
+    if (p_good >= 1.0 - 1e-12) {
+      n_needed = o.min_iterations;
+    } else if (p_good > 0) {
+      n_needed = std::ceil(std::log(1.0 - o.confidence) / std::log(1.0 - p_good));
+    }
+    needed = static_cast<int>(std::clamp<double>(n_needed, o.min_iterations, o.max_iterations));
+  }
+  if (!std::isfinite(best_median)) {
+    std::ostringstream s;
+    s << "degenerate: all " << degenerate_samples
+      << " samples of 8 matches left F undetermined (repeated, collinear or homography-related "
+         "points)";
+    fit.status = FitStatus::Degenerate;
+    fit.reason = s.str();
+    return fit;
+  }
+
+  // Refit on the inliers while that lowers the truncated squared error sum(min(e, thr^2)) (MSAC's
+  // score: unlike the inlier count it rewards a better fit of the inliers, unlike the median it
+  // is not blind to half of them): least-squares 8-point, Sampson weighted by the previous
+  // estimate (one reweighting per round, converging towards the geometric-error fit).
+  scoreAll(best_F, m, o, &fit);
+  for (int round = 0; round < 6 && fit.num_inliers >= kSampleSize; ++round) {
+    std::vector<size_t> in;
+    for (size_t i = 0; i < n; ++i) {
+      if (fit.inliers[i]) in.push_back(i);
+    }
+    std::vector<Eigen::Vector2d> a, b;
+    toSubset(m, in, &a, &b);
+    Eigen::Matrix3d F;
+    if (!weightedEightPoint(a, b, &fit.F, &F)) break;
+    EpipolarFit refit = fit;
+    scoreAll(F, m, o, &refit);
+    if (refit.truncated_cost >= fit.truncated_cost) break;
+    const bool same = refit.inliers == fit.inliers;
+    fit = std::move(refit);
+    if (same && round >= 2) break;
+  }
+  finalChecks(m, o, &fit);
+  return fit;
+}
+
+EssentialFit estimateEssential(const std::vector<cv::Point2f>& p1,
+                               const std::vector<cv::Point2f>& p2, const Eigen::Matrix3d& K,
+                               const FundamentalOptions& o) {
+  checkOptions(o, "estimateEssential");
+  const Matches m = convertMatches(p1, p2, "estimateEssential");
+  if (!K.allFinite() || std::abs(K.determinant()) < 1e-12) {
+    throw Error("estimateEssential: K must be a finite, invertible intrinsics matrix");
+  }
+  EssentialFit fit;
+  if (!precheck(m, o, &fit)) return fit;
+  const cv::Mat Kcv = toCv(K);
+  cv::Mat mask;
+  const cv::Mat Es = cv::findEssentialMat(p1, p2, Kcv, cv::USAC_ACCURATE, o.confidence,
+                                          o.inlier_threshold_px, mask);
+  if (Es.empty() || Es.rows % 3 != 0) {
+    fit.status = FitStatus::Degenerate;
+    fit.reason = "degenerate: the 5-point RANSAC found no essential matrix";
+    return fit;
+  }
+  // The 5-point solver may return up to 10 candidates: rank them like the F hypotheses.
+  double best_median = std::numeric_limits<double>::infinity();
+  for (int k = 0; k < Es.rows / 3; ++k) {
+    const Eigen::Matrix3d E = fromCv(Es.rowRange(3 * k, 3 * k + 3));
+    const Eigen::Matrix3d F = fundamentalFromEssential(E, K, K);
+    const double med = median(squaredEpipolarErrors(F, m.p1, m.p2));
+    if (med < best_median) {
+      best_median = med;
+      fit.E = E / E.norm();
+    }
+  }
+  scoreAll(fundamentalFromEssential(fit.E, K, K), m, o, &fit);
+  fit.iterations = 1;
+  cv::Mat R, t, pose_mask(static_cast<int>(m.size()), 1, CV_8U);
+  for (size_t i = 0; i < m.size(); ++i) pose_mask.at<uint8_t>(static_cast<int>(i)) = fit.inliers[i];
+  fit.cheirality_inliers = cv::recoverPose(toCv(fit.E), p1, p2, Kcv, R, t, pose_mask);
+  fit.R = fromCv(R);
+  fit.t = Eigen::Vector3d(t.at<double>(0), t.at<double>(1), t.at<double>(2));
+  finalChecks(m, o, &fit);
+  return fit;
+}
+
+Eigen::Matrix3d fundamentalFromEssential(const Eigen::Matrix3d& E, const Eigen::Matrix3d& K1,
+                                         const Eigen::Matrix3d& K2) {
+  const Eigen::Matrix3d F = K2.inverse().transpose() * E * K1.inverse();
+  const double n = F.norm();
+  if (!(n > 0)) throw Error("fundamentalFromEssential: zero essential matrix");
+  return F / n;
+}
+
+Eigen::Matrix3d essentialFromFundamental(const Eigen::Matrix3d& F, const Eigen::Matrix3d& K1,
+                                         const Eigen::Matrix3d& K2) {
+  const Eigen::Matrix3d E = K2.transpose() * F * K1;
+  Eigen::JacobiSVD<Eigen::Matrix3d> svd(E, Eigen::ComputeFullU | Eigen::ComputeFullV);
+  const double s = 0.5 * (svd.singularValues()(0) + svd.singularValues()(1));
+  if (!(s > 0)) throw Error("essentialFromFundamental: zero fundamental matrix");
+  const Eigen::Matrix3d out =
+      svd.matrixU() * Eigen::Vector3d(s, s, 0).asDiagonal() * svd.matrixV().transpose();
+  return out / out.norm();
+}
+
+}  // namespace semantic_flow
