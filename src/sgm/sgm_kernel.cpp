@@ -237,6 +237,8 @@ inline int hmax128(__m128i m) {
 // A thin layer over the intrinsics so one template serves AVX-512BW (32 lanes) and AVX2 (16).
 // Masks come back as integers with kMaskBits bits per int16 lane (movemask_epi8 gives 2).
 #if defined(__AVX512BW__)
+// (Halves are taken with maskz_extracti64x4 rather than castsi512_si256 / extracti64x4, whose
+// GCC 12 definitions use an undefined register and trip -Wmaybe-uninitialized.)
 struct IsaAvx512 {
   using V = __m512i;
   static constexpr int kLanes = 32;
