@@ -3,17 +3,23 @@
 // model file (usable by FeatureExtractor) rewritten at every checkpoint.
 #include <unistd.h>
 
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
 #include <filesystem>
 #include <iostream>
+#include <numeric>
 #include <sstream>
 
 #include <torch/torch.h>
+#include <opencv2/imgcodecs.hpp>
 
 #include "semantic_flow/error.h"
 #include "semantic_flow/io/cli_args.h"
+#include "semantic_flow/io/flow_io.h"
+#include "semantic_flow/io/kitti_layout.h"
+#include "semantic_flow/matcher/feature_extractor.h"
 #include "semantic_flow/matcher/match_training.h"
 
 namespace sf = semantic_flow;
@@ -80,15 +86,112 @@ struct Progress {
   }
 };
 
+// --evaluate: the inference path on held-out pairs. Full-image features (one padded forward
+// pass per image) in fp32 and bf16: time per image, bf16-vs-fp32 agreement, and the same
+// "argmax within 3 px" accuracy as the training validation, but searched on the full-image
+// features (R+1 positions along the GT match's row and column, inside the image).
+int evaluate(const sf::CliArgs& args) {
+  const std::string model = args.get("evaluate");
+  const int range = args.getInt("range");
+  const int max_pairs = args.getInt("eval-pairs");
+  std::vector<sf::KittiPair> pairs;
+  for (const auto& d : splitList(args.get("val"))) {
+    for (const auto& p : sf::listKittiPairs(d)) {
+      if (!p.flow_noc.empty() || !p.flow_occ.empty()) pairs.push_back(p);
+    }
+  }
+  if (pairs.size() > static_cast<size_t>(max_pairs)) pairs.resize(max_pairs);
+  if (pairs.empty()) throw sf::Error("--evaluate: no validation pair with ground truth");
+  struct Stat {
+    std::vector<double> seconds;
+    long ok_h = 0, ok_v = 0, n = 0;
+  };
+  std::vector<sf::FeaturePrecision> precisions{sf::FeaturePrecision::kFloat32,
+                                               sf::FeaturePrecision::kBFloat16};
+  std::vector<Stat> stats(precisions.size());
+  double err2 = 0, norm2 = 0;
+  long agree = 0, agree_n = 0;
+  std::vector<sf::FeatureExtractor> extractors;
+  for (auto p : precisions) {
+    sf::FeatureExtractorOptions o;
+    o.precision = p;
+    o.threads = args.getInt("threads");
+    extractors.emplace_back(model, o);
+  }
+  for (const auto& kp : pairs) {
+    const cv::Mat a = cv::imread(kp.image1, cv::IMREAD_COLOR);
+    const cv::Mat b = cv::imread(kp.image2, cv::IMREAD_COLOR);
+    const sf::FlowField gt = sf::readKittiFlow(!kp.flow_noc.empty() ? kp.flow_noc : kp.flow_occ);
+    std::vector<std::vector<int>> best(precisions.size());
+    std::vector<sf::FeatureMap> fa(precisions.size());
+    for (size_t k = 0; k < precisions.size(); ++k) {
+      const auto t0 = Clock::now();
+      fa[k] = extractors[k].compute(a);
+      stats[k].seconds.push_back(std::chrono::duration<double>(Clock::now() - t0).count());
+      const sf::FeatureMap fb = extractors[k].compute(b);
+      // Every 7th pixel with GT whose match is inside the image.
+      long idx = 0;
+      for (int y = 0; y < a.rows; ++y) {
+        for (int x = 0; x < a.cols; ++x) {
+          if (!gt.valid.at<uint8_t>(y, x) || (idx++ % 7) != 0) continue;
+          const cv::Vec2f f = gt.flow.at<cv::Vec2f>(y, x);
+          const int tx = static_cast<int>(std::lround(x + f[0]));
+          const int ty = static_cast<int>(std::lround(y + f[1]));
+          if (tx < 0 || ty < 0 || tx >= b.cols || ty >= b.rows) continue;
+          const float* q = fa[k].at(x, y);
+          for (int dir = 0; dir < 2; ++dir) {
+            int arg = 0;
+            float top = -INFINITY;
+            for (int d = -range / 2; d <= range / 2; ++d) {
+              const int cx = dir == 0 ? tx + d : tx, cy = dir == 0 ? ty : ty + d;
+              if (cx < 0 || cy < 0 || cx >= b.cols || cy >= b.rows) continue;
+              const float s = std::inner_product(q, q + fb.dim, fb.at(cx, cy), 0.f);
+              if (s > top) top = s, arg = d;
+            }
+            const bool ok = std::abs(arg) <= 3;
+            (dir == 0 ? stats[k].ok_h : stats[k].ok_v) += ok;
+            best[k].push_back(arg);
+          }
+          ++stats[k].n;
+        }
+      }
+    }
+    for (size_t i = 0; i < fa[0].data.size(); ++i) {
+      const double e = fa[1].data[i] - fa[0].data[i];
+      err2 += e * e;
+      norm2 += double(fa[0].data[i]) * fa[0].data[i];
+    }
+    for (size_t i = 0; i < best[0].size(); ++i) agree += best[0][i] == best[1][i];
+    agree_n += static_cast<long>(best[0].size());
+  }
+  std::printf("model %s, %zu pairs (%dx%d), range %d, %d threads\n", model.c_str(), pairs.size(),
+              extractors[0].compute(cv::imread(pairs[0].image1)).width,
+              cv::imread(pairs[0].image1).rows, range, args.getInt("threads"));
+  for (size_t k = 0; k < precisions.size(); ++k) {
+    std::vector<double> s = stats[k].seconds;
+    std::sort(s.begin(), s.end());
+    std::printf(
+        "%s: forward %.3f s/image (median of %zu, min %.3f), within 3 px: h %.2f %% v %.2f %% "
+        "(%ld pixels)\n",
+        sf::toString(precisions[k]), s[s.size() / 2], s.size(), s.front(),
+        100.0 * stats[k].ok_h / stats[k].n, 100.0 * stats[k].ok_v / stats[k].n, stats[k].n);
+  }
+  std::printf("bf16 vs fp32: relative L2 feature error %.2e, same argmax %.2f %%\n",
+              std::sqrt(err2 / norm2), 100.0 * agree / agree_n);
+  return 0;
+}
+
 int run(int argc, char** argv) {
   const std::vector<std::string> folded = foldRepeated(argc, argv, "data");
   std::vector<const char*> cargv;
   for (const auto& s : folded) cargv.push_back(s.c_str());
 
   sf::CliArgs args("sf_train", "Trains the siamese matching network on KITTI-layout folders.");
-  args.option("data", "DIR", "training folder with GT flow (repeat or comma-separate)", true)
+  args.option("data", "DIR", "training folder with GT flow (repeat or comma-separate)")
       .option("val", "DIR", "held-out validation folder(s), comma-separated", true)
-      .option("out", "FILE", "model file, rewritten at every checkpoint", true)
+      .option("out", "FILE", "model file, rewritten at every checkpoint")
+      .option("evaluate", "MODEL", "instead of training: full-image inference check on --val")
+      .option("eval-pairs", "N", "pairs used by --evaluate", false, "5")
       .option("iterations", "N", "iterations (the LR schedule spans them)", false, "20000")
       .option("seed", "S", "seed of initialisation and sampling", false, "1")
       .option("resume", "CKPT", "continue from this checkpoint")
@@ -111,6 +214,11 @@ int run(int argc, char** argv) {
       .flag("no-bf16", "train in float32 instead of bf16 autocast")
       .flag("no-channels-last", "NCHW instead of NHWC activations");
   if (!args.parse(static_cast<int>(cargv.size()), cargv.data())) return 0;
+  if (args.has("evaluate")) {
+    torch::set_num_threads(args.getInt("threads"));
+    return evaluate(args);
+  }
+  if (!args.has("data") || !args.has("out")) throw sf::Error("--data and --out are required");
 
   std::string command;
   for (int i = 0; i < argc; ++i) command += (i ? " " : "") + std::string(argv[i]);
