@@ -10,6 +10,7 @@
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+#include <future>
 #include <iostream>
 #include <memory>
 #include <string>
@@ -71,9 +72,11 @@ int run(int argc, char** argv) {
   if (!args.parse(argc, argv)) return 0;
 
   const std::string seed_text = args.get("seed");
-  std::size_t used = 0;
-  const unsigned long long seed = std::stoull(seed_text, &used);
-  if (used != seed_text.size()) throw sf::Error("--seed must be a non-negative integer");
+  // std::stoull would accept "-3" (wrapping around) and "12abc" (stopping early).
+  if (seed_text.empty() || seed_text.size() > 19 ||
+      seed_text.find_first_not_of("0123456789") != std::string::npos)
+    throw sf::Error("--seed must be a non-negative integer, got '" + seed_text + "'");
+  const unsigned long long seed = std::stoull(seed_text);
   const int count = args.getInt("count");
   const bool sequence = args.getFlag("sequence");
   if (count < 1) throw sf::Error("--count must be at least 1");
@@ -100,13 +103,18 @@ int run(int argc, char** argv) {
               << " pairs/s" << std::flush;
   };
   if (!sequence) {
+    // PNG encoding is single-threaded: write pair k while pair k + 1 renders on all cores.
+    std::future<void> writing;
     for (int k = 0; k < count; ++k) {
       const int id = first_id + k;
-      const sf::SyntheticPair p = sf::generatePair(seed, id, size, options);
-      sf::writeSyntheticPair(out.string(), pairId(id), p);
+      auto p = std::make_shared<sf::SyntheticPair>(sf::generatePair(seed, id, size, options));
+      if (writing.valid()) writing.get();  // rethrows a write error
+      writing = std::async(std::launch::async,
+                           [&out, id, p] { sf::writeSyntheticPair(out.string(), pairId(id), *p); });
       ++pairs;
       progress(pairs, count);
     }
+    if (writing.valid()) writing.get();
   } else {
     const sf::DriveSequence drive(seed, count, size, options);
     const std::filesystem::path seq = out / "sequence";
