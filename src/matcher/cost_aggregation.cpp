@@ -42,108 +42,141 @@ namespace {
 
 // Sparse sums of one row after the horizontal pass: for every pixel the union of its row
 // neighbours' labels with the summed excess values, the summed fill values and the number of
-// contributing neighbours. Sized once for the worst case (every neighbour's labels distinct) and
-// filled by index: push_back's capacity checks were a fifth of the aggregation time.
+// contributing neighbours. Entries are written by index and the buffer only grows (once per
+// pixel at most a window's worth is checked): push_back's capacity checks were a fifth of the
+// aggregation time.
 struct SparseRow {
   std::vector<int32_t> offsets;  // width + 1
   std::vector<Candidate> entries;
   std::vector<float> fill_sum;
   std::vector<int> contributors;
 
-  SparseRow(int width, int max_entries)
-      : offsets(width + 1, 0), entries(max_entries), fill_sum(width), contributors(width) {}
+  explicit SparseRow(int width) : offsets(width + 1, 0), fill_sum(width), contributors(width) {}
 };
 
-// Dense per-label accumulator with a stamp, so that nothing is cleared between pixels and a
-// pixel's union is enumerated through `touched` only.
+// Per-pixel sums over the union of labels: open addressing in a small power-of-two table (a
+// dense slot per label of the 401x201 window is 640 KB, hit at random), generation stamps so
+// nothing is cleared between pixels, and the union enumerated through `touched`.
 class Accumulator {
  public:
-  Accumulator(int labels, int max_union)
-      : slots_(static_cast<size_t>(labels)), touched_(static_cast<size_t>(max_union)) {}
+  explicit Accumulator(int max_union) : touched_(static_cast<size_t>(max_union)) {
+    int cap = 64;
+    while (cap < 2 * max_union) cap *= 2;
+    mask_ = static_cast<uint32_t>(cap - 1);
+    slots_.resize(static_cast<size_t>(cap));
+  }
   void reset() {
-    if (++current_ == 0) {
-      for (auto& s : slots_) s.stamp = 0;
-      current_ = 1;
+    if (++generation_ == 0) {
+      for (auto& s : slots_) s.generation = 0;
+      generation_ = 1;
     }
     n_ = 0;
   }
   void add(int32_t label, float v) {
-    Slot& s = slots_[label];
-    if (s.stamp != current_) {
-      s.stamp = current_;
-      s.sum = 0.f;
-      touched_[n_++] = label;
+    uint32_t h = (static_cast<uint32_t>(label) * 2654435761u) & mask_;
+    while (true) {
+      Slot& s = slots_[h];
+      if (s.generation != generation_) {
+        s = {label, generation_, v};
+        touched_[n_++] = h;
+        return;
+      }
+      if (s.label == label) {
+        s.sum += v;
+        return;
+      }
+      h = (h + 1) & mask_;
     }
-    s.sum += v;
   }
   int size() const { return n_; }
-  int32_t touched(int i) const { return touched_[i]; }
-  float sum(int32_t label) const { return slots_[label].sum; }
+  int32_t label(int i) const { return slots_[touched_[i]].label; }
+  float sum(int i) const { return slots_[touched_[i]].sum; }
 
  private:
   struct Slot {
-    uint32_t stamp = 0;
+    int32_t label = 0;
+    uint32_t generation = 0;
     float sum = 0.f;
   };
   std::vector<Slot> slots_;
-  std::vector<int32_t> touched_;
+  std::vector<uint32_t> touched_;
+  uint32_t mask_ = 0;
+  uint32_t generation_ = 0;
   int n_ = 0;
-  uint32_t current_ = 0;
 };
 
-// The per-thread working memory of aggregateOnce (several MB for a KITTI row band), kept between
-// calls: allocating and zeroing it per stripe and iteration cost more than the sums.
+// The per-thread working memory of aggregateOnce, kept between calls: allocating and zeroing it
+// per stripe and iteration cost more than the sums.
 struct Scratch {
   Accumulator acc;
   std::vector<Candidate> buffer;
   std::vector<SparseRow> ring;
-  int labels, width, side, k;
+  int width, side, ring_rows, per_neighbour;
 
-  Scratch(int labels_, int width_, int side_, int k_)
-      : acc(labels_, side_ * side_ * k_),
-        buffer(static_cast<size_t>(side_) * side_ * k_),
-        ring(side_, SparseRow(width_, width_ * side_ * k_)),
-        labels(labels_),
+  Scratch(int width_, int side_, int ring_rows_, int per_neighbour_)
+      : acc(side_ * side_ * per_neighbour_),
+        buffer(static_cast<size_t>(side_) * side_ * per_neighbour_),
+        ring(ring_rows_, SparseRow(width_)),
         width(width_),
         side(side_),
-        k(k_) {}
-  static Scratch& forThread(int labels, int width, int side, int k) {
+        ring_rows(ring_rows_),
+        per_neighbour(per_neighbour_) {}
+  static Scratch& forThread(int width, int side, int ring_rows, int per_neighbour) {
     thread_local std::unique_ptr<Scratch> s;
-    if (!s || s->labels != labels || s->width != width || s->side != side || s->k != k) {
-      s = std::make_unique<Scratch>(labels, width, side, k);
+    if (!s || s->width != width || s->side != side || s->ring_rows != ring_rows ||
+        s->per_neighbour != per_neighbour) {
+      s = std::make_unique<Scratch>(width, side, ring_rows, per_neighbour);
     }
     return *s;
   }
 };
 
-// One iteration: `values` holds v_j(s) = c_j(s) - f_j per stored candidate, `fill` f_j.
-// sorted: see detail::selectBest (only the last iteration needs fully sorted lists).
+// Moves the best n of c[0, size) to its front with the best m of them in [0, m) (m <= n), the
+// best at [0] and the n-th at [n - 1] (sorted: fully ordered). The next iteration reads the first
+// m as a neighbour's union_top labels and [n - 1] as its fill value.
+void selectBestPrefix(Candidate* c, int size, int n, int m, bool sorted) {
+  detail::selectBest(c, size, n, sorted);
+  if (sorted || m >= n - 1) return;
+  std::nth_element(c, c + (m - 1), c + (n - 1));  // [n - 1] stays the n-th
+  if (m > 1) std::iter_swap(c, std::min_element(c, c + m));
+}
+
+// One iteration: `values` holds v_j(s) = c_j(s) - f_j per stored candidate, `fill` f_j. Each
+// neighbour contributes its first `per_neighbour` entries (its best ones).
 void aggregateOnce(const TopKMatches& in, const std::vector<float>& values,
-                   const std::vector<float>& fill, int radius, bool sorted, TopKMatches& out) {
+                   const std::vector<float>& fill, int radius, int stride, int per_neighbour,
+                   bool sorted, TopKMatches& out) {
   const int w = in.width();
   const int h = in.height();
   const int k = in.k();
   const SearchWindow& win = in.window();
   const int side = 2 * radius + 1;
+  const int reach = radius * stride;  // farthest neighbour, in pixels
+  const int ring_rows = 2 * reach + 1;
   const auto idx = [w](int x, int y) { return static_cast<size_t>(y) * w + x; };
 
   cv::parallel_for_(
       cv::Range(0, h),
       [&](const cv::Range& rows) {
-        Scratch& scratch = Scratch::forThread(win.numLabels(), w, side, k);
+        Scratch& scratch = Scratch::forThread(w, side, ring_rows, per_neighbour);
         Accumulator& acc = scratch.acc;
         std::vector<Candidate>& buffer = scratch.buffer;
         std::vector<SparseRow>& ring = scratch.ring;
-        int next_row = std::max(0, rows.start - radius);  // next row the horizontal pass makes
+        int next_row = std::max(0, rows.start - reach);  // next row the horizontal pass makes
 
         const auto horizontal = [&](int y, SparseRow& r) {
           int e = 0;
           for (int x = 0; x < w; ++x) {
+            if (r.entries.size() < static_cast<size_t>(e + side * per_neighbour)) {
+              r.entries.resize(std::max(2 * r.entries.size(), size_t(e + side * per_neighbour)));
+            }
             acc.reset();
             float fill_sum = 0.f;
             int contributors = 0;
-            for (int xn = std::max(0, x - radius); xn <= std::min(w - 1, x + radius); ++xn) {
-              const int n = in.count(xn, y);
+            for (int a = -radius; a <= radius; ++a) {
+              const int xn = x + a * stride;
+              if (xn < 0 || xn >= w) continue;
+              const int n = std::min(per_neighbour, in.count(xn, y));
               if (n == 0) continue;
               fill_sum += fill[idx(xn, y)];
               ++contributors;
@@ -153,44 +186,44 @@ void aggregateOnce(const TopKMatches& in, const std::vector<float>& values,
             }
             r.fill_sum[x] = fill_sum;
             r.contributors[x] = contributors;
-            for (int i = 0; i < acc.size(); ++i) {
-              const int32_t l = acc.touched(i);
-              r.entries[e++] = {acc.sum(l), l};
-            }
+            Candidate* dst = r.entries.data() + e;
+            for (int i = 0; i < acc.size(); ++i) dst[i] = {acc.sum(i), acc.label(i)};
+            e += acc.size();
             r.offsets[x + 1] = e;
           }
         };
 
         for (int y = rows.start; y < rows.end; ++y) {
-          const int y_lo = std::max(0, y - radius);
-          const int y_hi = std::min(h - 1, y + radius);
-          for (; next_row <= y_hi; ++next_row) horizontal(next_row, ring[next_row % side]);
+          const int y_hi = std::min(h - 1, y + reach);
+          for (; next_row <= y_hi; ++next_row) horizontal(next_row, ring[next_row % ring_rows]);
           for (int x = 0; x < w; ++x) {
+            if (in.count(x, y) == 0) {  // not queried: stays without candidates
+              out.setCount(x, y, 0);
+              continue;
+            }
             acc.reset();
             float fill_sum = 0.f;
             int contributors = 0;
-            for (int yn = y_lo; yn <= y_hi; ++yn) {
-              const SparseRow& r = ring[yn % side];
+            for (int b = -radius; b <= radius; ++b) {
+              const int yn = y + b * stride;
+              if (yn < 0 || yn >= h) continue;
+              const SparseRow& r = ring[yn % ring_rows];
               fill_sum += r.fill_sum[x];
               contributors += r.contributors[x];
               const Candidate* c = r.entries.data();
               for (int e = r.offsets[x]; e < r.offsets[x + 1]; ++e) acc.add(c[e].label, c[e].score);
             }
-            if (contributors == 0) {
-              out.setCount(x, y, 0);
-              continue;
-            }
-            const float inv_n = 1.f / contributors;
+            const float inv_n = 1.f / contributors;  // >= 1: the pixel itself
             int size = 0;
             for (int i = 0; i < acc.size(); ++i) {
-              const int32_t l = acc.touched(i);
+              const int32_t l = acc.label(i);
               const int x2 = x + win.dx(l);
               const int y2 = y + win.dy(l);
               if (x2 < 0 || y2 < 0 || x2 >= w || y2 >= h) continue;
-              buffer[size++] = {(fill_sum + acc.sum(l)) * inv_n, l};
+              buffer[size++] = {(fill_sum + acc.sum(i)) * inv_n, l};
             }
             const int n = std::min(k, size);
-            detail::selectBest(buffer.data(), size, n, sorted);
+            selectBestPrefix(buffer.data(), size, n, std::min(n, per_neighbour), sorted);
             float* s = out.scores(x, y);
             int32_t* lb = out.labels(x, y);
             for (int i = 0; i < n; ++i) {
@@ -213,6 +246,9 @@ TopKMatches aggregateCosts(const TopKMatches& matches, const AggregationOptions&
                 std::to_string(options.window));
   }
   if (options.iterations < 0) throw Error("aggregateCosts: negative iteration count");
+  if (options.union_top < 0 || options.stride < 1) {
+    throw Error("aggregateCosts: union_top must be >= 0 and stride >= 1");
+  }
   const bool softmax = options.mode == AggregationMode::kSoftmax;
   TopKMatches current =
       softmax ? softmaxNormalise(matches, options.temperature) : TopKMatches(matches);
@@ -222,6 +258,7 @@ TopKMatches aggregateCosts(const TopKMatches& matches, const AggregationOptions&
   std::vector<float> values(static_cast<size_t>(w) * h * k, 0.f);
   std::vector<float> fill(static_cast<size_t>(w) * h, 0.f);
   TopKMatches next(w, h, k, current.window());
+  const int per_neighbour = options.union_top > 0 ? std::min(options.union_top, k) : k;
   for (int t = 0; t < options.iterations; ++t) {
     cv::parallel_for_(cv::Range(0, h), [&](const cv::Range& rows) {
       for (int y = rows.start; y < rows.end; ++y) {
@@ -236,7 +273,8 @@ TopKMatches aggregateCosts(const TopKMatches& matches, const AggregationOptions&
         }
       }
     });
-    aggregateOnce(current, values, fill, options.window / 2, t == options.iterations - 1, next);
+    aggregateOnce(current, values, fill, options.window / 2, options.stride, per_neighbour,
+                  t == options.iterations - 1, next);
     std::swap(current, next);
   }
   return current;

@@ -152,14 +152,33 @@ inline bool operator<(const Candidate& a, const Candidate& b) {
 // Moves the best n of c[0, size) to its front. sorted: fully ordered best first; otherwise
 // only the best is at [0] and the n-th best at [n - 1] (all a search's intermediate steps need:
 // sorting 30 entries per pixel costs more than the rest of an aggregation step).
+// The n-th best score is found on the bare floats first (a branch-free comparison on half the
+// bytes; the tie-broken pair order was the search's largest single cost), then the candidates
+// above it are moved forward and ties at it are resolved by label.
 inline void selectBest(Candidate* c, int size, int n, bool sorted) {
   if (n <= 0) return;
-  if (n < size) std::nth_element(c, c + (n - 1), c + size);
+  if (n < size) {
+    thread_local std::vector<float> scores;
+    scores.resize(static_cast<size_t>(size));
+    for (int i = 0; i < size; ++i) scores[i] = c[i].score;
+    std::nth_element(scores.begin(), scores.begin() + (n - 1), scores.end(), std::greater<float>());
+    const float t = scores[n - 1];
+    int above = 0;
+    for (int i = 0; i < size; ++i) {
+      if (c[i].score > t) std::swap(c[above++], c[i]);
+    }
+    int tied = above;
+    for (int i = above; i < size; ++i) {
+      if (c[i].score == t) std::swap(c[tied++], c[i]);
+    }
+    // [above, tied) hold score t; the smallest labels among them fill the remaining places.
+    if (tied > n) std::nth_element(c + above, c + (n - 1), c + tied);
+  }
   if (sorted) {
     std::sort(c, c + n);
-  } else {
-    if (n == size) std::nth_element(c, c + (n - 1), c + size);  // the worst to [n - 1]
-    if (n > 1) std::iter_swap(c, std::min_element(c, c + (n - 1)));
+  } else if (n > 1) {
+    std::iter_swap(c, std::min_element(c, c + n));                // the best to [0]
+    std::iter_swap(c + (n - 1), std::max_element(c + 1, c + n));  // the n-th to [n - 1]
   }
 }
 
@@ -186,6 +205,45 @@ class BoundedList {
   int32_t* labels_;
   int k_;
   int n_ = 0;
+};
+
+// A set of labels for one pixel at a time: open addressing in a power-of-two table small
+// enough for L1 (a dense stamp per label of the 401x201 window is 320 KB, and the offers of a
+// pixel hit it at random). Generation stamps, so nothing is cleared between pixels.
+class LabelSet {
+ public:
+  // Room for `max_entries` labels per pixel at a load factor <= 1/2.
+  explicit LabelSet(int max_entries) {
+    int cap = 64;
+    while (cap < 2 * max_entries) cap *= 2;
+    mask_ = static_cast<uint32_t>(cap - 1);
+    slots_.assign(static_cast<size_t>(cap), 0);
+  }
+  void clear() {
+    if (++generation_ == 0) {  // wrapped: old stamps could collide
+      std::fill(slots_.begin(), slots_.end(), 0);
+      generation_ = 1;
+    }
+  }
+  // True the first time `label` (>= 0) is inserted since clear().
+  bool insert(int32_t label) {
+    const uint64_t key = (static_cast<uint64_t>(generation_) << 32) | static_cast<uint32_t>(label);
+    uint32_t h = (static_cast<uint32_t>(label) * 2654435761u) & mask_;
+    while (true) {
+      uint64_t& s = slots_[h];
+      if (s == key) return false;
+      if ((s >> 32) != generation_) {
+        s = key;
+        return true;
+      }
+      h = (h + 1) & mask_;
+    }
+  }
+
+ private:
+  std::vector<uint64_t> slots_;  // generation << 32 | label
+  uint32_t mask_ = 0;
+  uint32_t generation_ = 0;
 };
 
 // splitmix64: a stateless hash used as a per-pixel random source, so results do not depend on

@@ -129,52 +129,95 @@ struct Level {
   }
 };
 
-// Exhaustive search of `roi` into `out` (roi-sized). Queries are processed in tiles of consecutive
-// pixels of one row: each second-image vector is loaded once per tile and scored against the
-// tile's queries from L1 (cpu-budget.md: banding pays 2.4x), four dot products at a time.
-void exhaustiveInto(const Level& lv, const cv::Rect& roi, TopKMatches& out) {
+// The pixels a search answers: per row, the sorted columns that are queried.
+struct QuerySet {
+  std::vector<std::vector<int>> columns;  // columns[y]
+  bool all = true;                        // every pixel (columns left empty)
+
+  bool queried(int x, int y) const {
+    return all || std::binary_search(columns[y].begin(), columns[y].end(), x);
+  }
+};
+
+QuerySet makeQuerySet(int w, int h, int stride, const cv::Mat& mask) {
+  QuerySet q;
+  if (stride == 1 && mask.empty()) return q;
+  q.all = false;
+  q.columns.resize(h);
+  for (int y = 0; y < h; ++y) {
+    const uint8_t* m = mask.empty() ? nullptr : mask.ptr<uint8_t>(y);
+    const bool grid_row = y % stride == 0;
+    for (int x = 0; x < w; ++x) {
+      if ((grid_row && x % stride == 0) || (m && m[x])) q.columns[y].push_back(x);
+    }
+  }
+  return q;
+}
+
+// Exhaustive search of the roi pixels in [x0, x0 + len) of roi row `ry` into `out` (roi-sized).
+// Queries are processed in tiles of consecutive pixels of one row: each second-image vector is
+// loaded once per tile and scored against the tile's queries from L1 (cpu-budget.md: banding
+// pays 2.4x), four dot products at a time.
+void exhaustiveRun(const Level& lv, const cv::Rect& roi, int ry, int run_x0, int run_len,
+                   std::vector<BoundedList>& lists, TopKMatches& out) {
   constexpr int kTile = 8;
   const int k = out.k();
   const SearchWindow& window = lv.window;
   const int stride = lv.first.stride;
+  const int y = roi.y + ry;
+  for (int tx = run_x0; tx < run_x0 + run_len; tx += kTile) {
+    const int x0 = roi.x + tx;
+    const int nq = std::min(kTile, run_x0 + run_len - tx);
+    lists.clear();
+    for (int q = 0; q < nq; ++q)
+      lists.emplace_back(out.scores(tx + q, ry), out.labels(tx + q, ry), k);
+    for (int dy = -window.ry; dy <= window.ry; ++dy) {
+      const int y2 = y + dy;
+      if (y2 < 0 || y2 >= lv.height()) continue;
+      const int x2_lo = std::max(0, x0 - window.rx);
+      const int x2_hi = std::min(lv.width() - 1, x0 + nq - 1 + window.rx);
+      for (int x2 = x2_lo; x2 <= x2_hi; ++x2) {
+        const uint8_t* b = lv.second.at(x2, y2);
+        // Tile pixels q with |x2 - (x0 + q)| <= rx, in groups of four (a short group repeats its
+        // last query; the extra results are dropped).
+        const int q_lo = std::max(0, x2 - window.rx - x0);
+        const int q_hi = std::min(nq - 1, x2 + window.rx - x0);
+        for (int q = q_lo; q <= q_hi; q += 4) {
+          const uint8_t* as[4];
+          const uint8_t* bs[4] = {b, b, b, b};
+          for (int j = 0; j < 4; ++j) as[j] = lv.first.at(x0 + std::min(q + j, q_hi), y);
+          int32_t dots[4];
+          detail::dotU8S8x4(as, bs, stride, dots);
+          for (int j = 0; j < 4 && q + j <= q_hi; ++j) {
+            lists[q + j].insert(lv.score(dots[j], x2, y2), window.label(x2 - x0 - q - j, dy));
+          }
+        }
+      }
+    }
+    for (int q = 0; q < nq; ++q) out.setCount(tx + q, ry, lists[q].size());
+  }
+}
+
+// Exhaustive search of `roi` (all its pixels, or those of `query` in image coordinates).
+void exhaustiveInto(const Level& lv, const cv::Rect& roi, const QuerySet& query, TopKMatches& out) {
   cv::parallel_for_(
       cv::Range(0, roi.height),
       [&](const cv::Range& rows) {
         std::vector<BoundedList> lists;
         for (int ry = rows.start; ry < rows.end; ++ry) {
-          const int y = roi.y + ry;
-          for (int tx = 0; tx < roi.width; tx += kTile) {
-            const int x0 = roi.x + tx;
-            const int nq = std::min(kTile, roi.width - tx);
-            lists.clear();
-            for (int q = 0; q < nq; ++q) {
-              lists.emplace_back(out.scores(tx + q, ry), out.labels(tx + q, ry), k);
-            }
-            for (int dy = -window.ry; dy <= window.ry; ++dy) {
-              const int y2 = y + dy;
-              if (y2 < 0 || y2 >= lv.height()) continue;
-              const int x2_lo = std::max(0, x0 - window.rx);
-              const int x2_hi = std::min(lv.width() - 1, x0 + nq - 1 + window.rx);
-              for (int x2 = x2_lo; x2 <= x2_hi; ++x2) {
-                const uint8_t* b = lv.second.at(x2, y2);
-                // Tile pixels q with |x2 - (x0 + q)| <= rx, in groups of four (a short group
-                // repeats its last query; the extra results are dropped).
-                const int q_lo = std::max(0, x2 - window.rx - x0);
-                const int q_hi = std::min(nq - 1, x2 + window.rx - x0);
-                for (int q = q_lo; q <= q_hi; q += 4) {
-                  const uint8_t* as[4];
-                  const uint8_t* bs[4] = {b, b, b, b};
-                  for (int j = 0; j < 4; ++j) as[j] = lv.first.at(x0 + std::min(q + j, q_hi), y);
-                  int32_t dots[4];
-                  detail::dotU8S8x4(as, bs, stride, dots);
-                  for (int j = 0; j < 4 && q + j <= q_hi; ++j) {
-                    lists[q + j].insert(lv.score(dots[j], x2, y2),
-                                        window.label(x2 - x0 - q - j, dy));
-                  }
-                }
-              }
-            }
-            for (int q = 0; q < nq; ++q) out.setCount(tx + q, ry, lists[q].size());
+          if (query.all) {
+            exhaustiveRun(lv, roi, ry, 0, roi.width, lists, out);
+            continue;
+          }
+          // Runs of consecutive queried columns inside the roi.
+          const std::vector<int>& cols = query.columns[roi.y + ry];
+          size_t i = 0;
+          while (i < cols.size()) {
+            size_t j = i + 1;
+            while (j < cols.size() && cols[j] == cols[j - 1] + 1) ++j;
+            const int lo = std::max(cols[i], roi.x), hi = std::min(cols[j - 1] + 1, roi.br().x);
+            if (lo < hi) exhaustiveRun(lv, roi, ry, lo - roi.x, hi - lo, lists, out);
+            i = j;
           }
         }
       },
@@ -212,28 +255,22 @@ SearchWindow halve(const SearchWindow& w) {
   return SearchWindow((w.rx + 1) / 2, (w.ry + 1) / 2);
 }
 
-// Per-stripe scratch of the fast search: a visited stamp per label (nothing is cleared between
-// pixels), the scored candidates of the current pixel and the ones still to score.
+// Per-stripe scratch of the fast search: the labels seen for the current pixel (a small hash
+// set, nothing is cleared between pixels), its scored candidates and the ones still to score.
 class Scratch {
  public:
-  explicit Scratch(int labels) : stamp_(static_cast<size_t>(labels), 0) {
+  // `max_offers`: a bound on the labels one pixel can be offered.
+  explicit Scratch(int max_offers) : seen_(max_offers) {
     scored.reserve(1024);
     pending_.reserve(1024);
   }
   void nextPixel() {
-    if (++current_ == 0) {  // wrapped: old stamps could collide
-      std::fill(stamp_.begin(), stamp_.end(), 0);
-      current_ = 1;
-    }
+    seen_.clear();
     scored.clear();
     pending_.clear();
   }
   // True the first time `label` is seen for the current pixel.
-  bool visit(int32_t label) {
-    if (stamp_[label] == current_) return false;
-    stamp_[label] = current_;
-    return true;
-  }
+  bool visit(int32_t label) { return seen_.insert(label); }
   // Label (dx, dy) for pixel (x, y), queued if it is new for this pixel, inside the window and
   // lands inside the second image.
   void offer(const Level& lv, int x, int y, int dx, int dy) {
@@ -287,8 +324,7 @@ class Scratch {
     int32_t label;
     int x2, y2;
   };
-  std::vector<uint32_t> stamp_;
-  uint32_t current_ = 0;
+  detail::LabelSet seen_;
   std::vector<Pending> pending_;
 };
 
@@ -300,7 +336,7 @@ TopKMatches refineFromParent(const Level& lv, const TopKMatches& parent, int k, 
   cv::parallel_for_(
       cv::Range(0, lv.height()),
       [&](const cv::Range& rows) {
-        Scratch s(lv.window.numLabels());
+        Scratch s(parent.k() * (2 * radius + 1) * (2 * radius + 1));
         for (int y = rows.start; y < rows.end; ++y) {
           const int py = std::min(y / 2, parent.height() - 1);
           for (int x = 0; x < lv.width(); ++x) {
@@ -336,7 +372,7 @@ void propagate(const Level& lv, const TopKMatches& in, int samples, uint64_t see
   cv::parallel_for_(
       cv::Range(0, h),
       [&](const cv::Range& rows) {
-        Scratch s(win.numLabels());
+        Scratch s(5 * in.k() + samples);
         for (int y = rows.start; y < rows.end; ++y) {
           for (int x = 0; x < w; ++x) {
             s.nextPixel();
@@ -375,6 +411,59 @@ void propagate(const Level& lv, const TopKMatches& in, int samples, uint64_t see
       stripesFor(h));
 }
 
+// The finest level from its parent, pixel by pixel (TopKSearchOptions::refine_parents): the
+// best labels of the pixel's own parent and of the three other parents nearest to the pixel's
+// centre (x even lies in the left half of its parent, so the left neighbour is nearer). The
+// parent's lists must be sorted best first.
+void refineFinest(const Level& lv, const TopKMatches& parent, const TopKSearchOptions& o,
+                  const QuerySet& query, TopKMatches& out) {
+  const int radius = o.refine_radius;
+  const int own_n = o.refine_parents > 0 ? std::min(o.refine_parents, parent.k()) : parent.k();
+  const int near_n = std::min(o.neighbour_parents, parent.k());
+  const int side = 2 * radius + 1;
+  const SearchWindow& pw = parent.window();
+  const int pw_w = parent.width(), pw_h = parent.height();
+  const auto nearer = [](int v, int p, int n) {
+    return std::clamp(v % 2 == 0 ? p - 1 : p + 1, 0, n - 1);
+  };
+  cv::parallel_for_(
+      cv::Range(0, lv.height()),
+      [&](const cv::Range& rows) {
+        Scratch s((own_n + 3 * near_n) * side * side);
+        const auto offerParent = [&](int x, int y, int px, int py, int n_max) {
+          const int n = std::min(n_max, parent.count(px, py));
+          const int32_t* pl = parent.labels(px, py);
+          for (int i = 0; i < n; ++i) {
+            const int cx = 2 * pw.dx(pl[i]);
+            const int cy = 2 * pw.dy(pl[i]);
+            for (int ey = -radius; ey <= radius; ++ey) {
+              for (int ex = -radius; ex <= radius; ++ex) s.offer(lv, x, y, cx + ex, cy + ey);
+            }
+          }
+        };
+        const auto pixel = [&](int x, int y) {
+          const int px = std::min(x / 2, pw_w - 1), py = std::min(y / 2, pw_h - 1);
+          s.nextPixel();
+          offerParent(x, y, px, py, own_n);
+          if (near_n > 0) {
+            const int qx = nearer(x, px, pw_w), qy = nearer(y, py, pw_h);
+            if (qx != px) offerParent(x, y, qx, py, near_n);
+            if (qy != py) offerParent(x, y, px, qy, near_n);
+            if (qx != px && qy != py) offerParent(x, y, qx, qy, near_n);
+          }
+          s.store(lv, x, y, out, true);
+        };
+        for (int y = rows.start; y < rows.end; ++y) {
+          if (query.all) {
+            for (int x = 0; x < lv.width(); ++x) pixel(x, y);
+          } else {
+            for (int x : query.columns[y]) pixel(x, y);
+          }
+        }
+      },
+      stripesFor(lv.height()));
+}
+
 }  // namespace
 
 TopKMatches exhaustiveTopK(const FeatureMap& first, const FeatureMap& second,
@@ -385,7 +474,7 @@ TopKMatches exhaustiveTopK(const FeatureMap& first, const FeatureMap& second,
   if (roi.empty()) roi = image;
   if ((roi & image) != roi) throw Error("exhaustiveTopK: roi outside the image");
   TopKMatches out(roi.width, roi.height, k, window);
-  exhaustiveInto(Level(first, second, window), roi, out);
+  exhaustiveInto(Level(first, second, window), roi, QuerySet(), out);
   return out;
 }
 
@@ -397,6 +486,14 @@ TopKMatches fastTopK(const FeatureMap& first, const FeatureMap& second, const Se
   if (options.coarsest_max_labels < 1 || options.refine_radius < 0 ||
       options.propagation_passes < 0 || options.random_samples < 0) {
     throw Error("fastTopK: invalid search options");
+  }
+  if (options.refine_parents < 0 || options.neighbour_parents < 0 || options.query_stride < 1) {
+    throw Error("fastTopK: refine_parents / neighbour_parents must be >= 0, query_stride >= 1");
+  }
+  if (!options.query_mask.empty() &&
+      (options.query_mask.type() != CV_8UC1 || options.query_mask.cols != first.width ||
+       options.query_mask.rows != first.height)) {
+    throw Error("fastTopK: query_mask must be CV_8UC1 of the image's size");
   }
   // Pyramid: stop when the window is small enough for exhaustive search, or when a further
   // level would leave fewer labels than coarse_k or an image too small to match.
@@ -420,23 +517,34 @@ TopKMatches fastTopK(const FeatureMap& first, const FeatureMap& second, const Se
   }
 
   const int top = static_cast<int>(levels.size()) - 1;
-  const auto kAt = [&](int l) { return l == 0 ? options.k : options.coarse_k; };
+  const QuerySet query =
+      makeQuerySet(first.width, first.height, options.query_stride, options.query_mask);
+  if (top == 0) {  // the window is small enough: exhaustive on the queried pixels
+    TopKMatches out(first.width, first.height, options.k, window);
+    exhaustiveInto(levels[0], cv::Rect(0, 0, first.width, first.height), query, out);
+    return out;
+  }
   const Level& coarsest = levels[top];
-  TopKMatches current(coarsest.width(), coarsest.height(), kAt(top), coarsest.window);
-  exhaustiveInto(coarsest, cv::Rect(0, 0, coarsest.width(), coarsest.height()), current);
-  // Intermediate lists are only partially ordered (best first, worst last); the last step sorts.
-  for (int l = top - 1; l >= 0; --l) {
+  TopKMatches current(coarsest.width(), coarsest.height(), options.coarse_k, coarsest.window);
+  exhaustiveInto(coarsest, cv::Rect(0, 0, coarsest.width(), coarsest.height()), QuerySet(),
+                 current);
+  // The coarse levels at full density. Their lists are only partially ordered (best first,
+  // worst last) except at level 1, whose sorted lists the finest level takes its best from.
+  for (int l = top - 1; l >= 1; --l) {
     const int passes = options.propagation_passes;
-    current =
-        refineFromParent(levels[l], current, kAt(l), options.refine_radius, l == 0 && passes == 0);
+    current = refineFromParent(levels[l], current, options.coarse_k, options.refine_radius,
+                               l == 1 && passes == 0);
     TopKMatches next(current.width(), current.height(), current.k(), current.window());
     for (int p = 0; p < passes; ++p) {
       propagate(levels[l], current, options.random_samples,
-                detail::mix64(options.seed + 1000003ull * l + p), l == 0 && p == passes - 1, next);
+                detail::mix64(options.seed + 1000003ull * l + p), l == 1 && p == passes - 1, next);
       std::swap(current, next);
     }
   }
-  return current;
+  // (When level 1 is the exhaustive one, its bounded lists are sorted too.)
+  TopKMatches out(first.width, first.height, options.k, window);
+  refineFinest(levels[0], current, options, query, out);
+  return out;
 }
 
 TopKRecall measureRecall(const FeatureMap& first, const FeatureMap& second, const TopKMatches& fast,

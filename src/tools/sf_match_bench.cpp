@@ -86,8 +86,8 @@ struct Timing {
 struct Accuracy {
   long long confident = 0;  // confident matches with ground truth
   long long within3 = 0;
-  long long outliers = 0;    // KITTI Fl outliers among them
-  long long queried = 0;     // pixels with any candidate
+  long long outliers = 0;  // KITTI Fl outliers among them
+  long long queried = 0;   // pixels with any candidate
   long long confident_all = 0;
   double within3Pct() const { return confident ? 100.0 * within3 / confident : NAN; }
   double flPct() const { return confident ? 100.0 * outliers / confident : NAN; }
@@ -112,6 +112,7 @@ struct Pair {
   std::string id;
   cv::Mat im1, im2;
   sf::FlowField gt;
+  cv::Mat mask;  // instance / obj_map > 0 (empty when the set has none)
 };
 
 Pair loadPair(const sf::KittiPair& p, double scale) {
@@ -123,6 +124,8 @@ Pair loadPair(const sf::KittiPair& p, double scale) {
   if (out.im1.size() != out.im2.size()) throw sf::Error("pair " + p.id + ": images differ in size");
   const std::string gt_path = !p.flow_occ.empty() ? p.flow_occ : p.flow_noc;
   if (!gt_path.empty()) out.gt = sf::readFlow(gt_path);
+  const std::string mask_path = !p.instance.empty() ? p.instance : p.obj_map;
+  if (!mask_path.empty()) out.mask = sf::readInstanceMask(mask_path) > 0;
   if (scale != 1.0) {
     const cv::Size s(std::max(1, static_cast<int>(std::lround(out.im1.cols * scale))),
                      std::max(1, static_cast<int>(std::lround(out.im1.rows * scale))));
@@ -132,6 +135,7 @@ Pair loadPair(const sf::KittiPair& p, double scale) {
       cv::Mat f, v;
       cv::resize(out.gt.flow, f, s, 0, 0, cv::INTER_NEAREST);
       cv::resize(out.gt.valid, v, s, 0, 0, cv::INTER_NEAREST);
+      if (!out.mask.empty()) cv::resize(out.mask, out.mask, s, 0, 0, cv::INTER_NEAREST);
       f *= scale;
       out.gt = sf::FlowField(f, v);
     }
@@ -142,8 +146,8 @@ Pair loadPair(const sf::KittiPair& p, double scale) {
   return out;
 }
 
-void scoreConfident(const sf::ConfidentMatches& c, const sf::TopKMatches& m, const sf::FlowField& gt,
-                    Accuracy& acc) {
+void scoreConfident(const sf::ConfidentMatches& c, const sf::TopKMatches& m,
+                    const sf::FlowField& gt, Accuracy& acc) {
   for (int y = 0; y < m.height(); ++y) {
     const auto* f = c.matches.flow.ptr<cv::Vec2f>(y);
     const auto* v = c.matches.valid.ptr<uint8_t>(y);
@@ -194,18 +198,40 @@ int main(int argc, char** argv) {
   args.option("crop", "PX", "side of the recall crops (exhaustive search on them)", false, "24");
   args.option("census-window", "WxH", "census window (11x11 gives 128-d vectors)", false, "9x7");
   args.option("precision", "P", "learned features: fp32 or bf16", false, "fp32");
+  args.option("stride", "N",
+              "query every N-th pixel (plus every pixel of the pair's instance/obj_map mask); "
+              "aggregation on the same grid",
+              false, "1");
+  args.option("refine-parents", "N", "TopKSearchOptions::refine_parents", false, "-1");
+  args.option("neighbour-parents", "N", "TopKSearchOptions::neighbour_parents", false, "-1");
+  args.option("union-top", "N", "AggregationOptions::union_top (0 = exact union)", false, "-1");
+  args.flag("compare-exact", "also run the exact aggregation and compare with it");
   try {
     if (!args.parse(argc, argv)) return 0;
     const double scale = args.getDouble("scale");
     const double fraction = args.getDouble("fraction");
     const int max_pairs = args.getInt("max-pairs");
     const int crop_side = args.getInt("crop");
-    if (!(scale > 0) || crop_side < 1 || max_pairs < 0) throw sf::Error("bad --scale/--crop/--max-pairs");
+    if (!(scale > 0) || crop_side < 1 || max_pairs < 0)
+      throw sf::Error("bad --scale/--crop/--max-pairs");
     sf::CensusOptions census;
     if (std::sscanf(args.get("census-window").c_str(), "%dx%d", &census.window_width,
                     &census.window_height) != 2) {
       throw sf::Error("--census-window must be WxH, e.g. 9x7");
     }
+
+    const int stride = args.getInt("stride");
+    sf::TopKSearchOptions search;
+    search.query_stride = stride;
+    if (args.getInt("refine-parents") >= 0) search.refine_parents = args.getInt("refine-parents");
+    if (args.getInt("neighbour-parents") >= 0) {
+      search.neighbour_parents = args.getInt("neighbour-parents");
+    }
+    const int union_top = args.getInt("union-top");
+    const bool compare_exact = args.getFlag("compare-exact");
+    long long exact_pixels = 0, exact_same = 0;
+    double exact_dscore = 0;
+    Accuracy exact_acc;
 
     std::vector<sf::KittiPair> pairs = sf::listKittiPairs(args.get("input"));
     if (max_pairs > 0 && static_cast<int>(pairs.size()) > max_pairs) pairs.resize(max_pairs);
@@ -244,12 +270,16 @@ int main(int argc, char** argv) {
         }
         sf::AggregationOptions agg;
         if (!learned) agg.temperature = 0.05f;  // census scores are in [-1, 1] (as the pipeline)
+        agg.stride = stride;
+        if (union_top >= 0) agg.union_top = union_top;
+        sf::TopKSearchOptions so = search;
+        if (stride > 1) so.query_mask = pair.mask;
         const sf::SearchWindow window = sf::SearchWindow::forImageWidth(size.width);
         Stopwatch total;
         sf::TopKMatches topk;
         {
           Stopwatch sw;
-          topk = sf::fastTopK(fa, fb, window);
+          topk = sf::fastTopK(fa, fb, window, so);
           rep.topk.add(sw);
         }
         sf::TopKMatches aggregated;
@@ -259,10 +289,28 @@ int main(int argc, char** argv) {
           rep.aggregation.add(sw);
         }
         rep.match_total.add(total);
-        const sf::ConfidentMatches conf = sf::selectConfidentFraction(
-            aggregated, sf::bestScoreConfidence(aggregated), fraction);
+        const sf::ConfidentMatches conf =
+            sf::selectConfidentFraction(aggregated, sf::bestScoreConfidence(aggregated), fraction);
         scoreConfident(conf, aggregated, pair.gt, rep.acc);
-        if (pi == 0) {
+        if (compare_exact && d == 1) {
+          sf::AggregationOptions exact = agg;
+          exact.union_top = 0;
+          const sf::TopKMatches ref = sf::aggregateCosts(topk, exact);
+          for (int y = 0; y < ref.height(); ++y) {
+            for (int x = 0; x < ref.width(); ++x) {
+              if (ref.count(x, y) == 0) continue;
+              ++exact_pixels;
+              exact_same +=
+                  aggregated.count(x, y) && aggregated.labels(x, y)[0] == ref.labels(x, y)[0];
+              if (aggregated.count(x, y)) {
+                exact_dscore += std::fabs(aggregated.scores(x, y)[0] - ref.scores(x, y)[0]);
+              }
+            }
+          }
+          scoreConfident(sf::selectConfidentFraction(ref, sf::bestScoreConfidence(ref), fraction),
+                         ref, pair.gt, exact_acc);
+        }
+        if (pi == 0 && stride == 1) {
           for (const cv::Rect& c : recallCrops(size, crop_side)) {
             const sf::TopKRecall r = sf::measureRecall(fa, fb, topk, c);
             rep.recall.top1 += r.top1;
@@ -301,9 +349,21 @@ int main(int argc, char** argv) {
                   fmt(100 * r.recall.overlap / nc, "%.1f").c_str(), r.features.text().c_str(),
                   r.topk.text().c_str(), r.aggregation.text().c_str());
     }
-    std::printf("recall: %% of %d-px crops (3 per set, first pair) where the fast search's best "
-                "label equals / is within 1 px of the exhaustive one, mean top-K overlap\n",
-                crop_side);
+    std::printf(
+        "recall: %% of %d-px crops (3 per set, first pair) where the fast search's best "
+        "label equals / is within 1 px of the exhaustive one, mean top-K overlap\n",
+        crop_side);
+    if (stride > 1) std::printf("recall: not measured for strided queries\n");
+    if (compare_exact && exact_pixels > 0) {
+      std::printf(
+          "census, exact union aggregation: best label equal on %.2f %% of the pixels, "
+          "mean |best score diff| %.4f; exact: <=3px %s %%, Fl %s %% (%lld conf/GT)\n",
+          100.0 * exact_same / exact_pixels, exact_dscore / exact_pixels,
+          fmt(exact_acc.within3Pct()).c_str(), fmt(exact_acc.flPct()).c_str(), exact_acc.confident);
+    }
+    std::printf(
+        "queried pixels per pair: %.0f\n",
+        reports[1].match_total.n ? double(reports[1].acc.queried) / reports[1].match_total.n : 0.0);
     std::printf("peak memory (ru_maxrss): %.0f MB\n", peakRssMb());
     return 0;
   } catch (const std::exception& e) {

@@ -211,6 +211,85 @@ TEST(Aggregation, SeparableEqualsDirect2D) {
   }
 }
 
+// Strided aggregation on a stride grid equals the dense aggregation of the grid packed into a
+// small image (labels scaled by the stride so that the same displacements are compared), and
+// pixels without candidates stay without.
+TEST(Aggregation, StridedGridEqualsPackedDenseAggregation) {
+  const int s = 3, gw = 7, gh = 5;
+  const SearchWindow win(2, 2);
+  const TopKMatches packed = randomMatches(gw, gh, 4, win, 31);
+  // Same lists on the grid of a (gw * s) x (gh * s) image with labels at s times the shift.
+  const SearchWindow big(2 * s, 2 * s);
+  TopKMatches sparse(gw * s, gh * s, 4, big);
+  for (int y = 0; y < gh; ++y) {
+    for (int x = 0; x < gw; ++x) {
+      std::vector<std::pair<int32_t, float>> list;
+      for (int i = 0; i < packed.count(x, y); ++i) {
+        const int32_t l = packed.labels(x, y)[i];
+        list.push_back({big.label(s * win.dx(l), s * win.dy(l)), packed.scores(x, y)[i]});
+      }
+      setList(sparse, x * s, y * s, list);
+    }
+  }
+  AggregationOptions o;
+  o.iterations = 2;
+  o.window = 3;
+  o.mode = AggregationMode::kRawScore;
+  const TopKMatches ref = aggregateCosts(packed, o);
+  o.stride = s;
+  const TopKMatches g = aggregateCosts(sparse, o);
+  for (int y = 0; y < gh * s; ++y) {
+    for (int x = 0; x < gw * s; ++x) {
+      if (x % s || y % s) {
+        EXPECT_EQ(g.count(x, y), 0);
+        continue;
+      }
+      // A packed label landing outside the packed image may land inside the big one: compare
+      // where the packed result is complete.
+      const int px = x / s, py = y / s;
+      ASSERT_GE(g.count(x, y), ref.count(px, py));
+      for (int i = 0; i < ref.count(px, py); ++i) {
+        const int32_t l = ref.labels(px, py)[i];
+        const float* gs = g.scores(x, y);
+        const int32_t* gl = g.labels(x, y);
+        const int32_t want = big.label(s * win.dx(l), s * win.dy(l));
+        const int j = static_cast<int>(std::find(gl, gl + g.count(x, y), want) - gl);
+        if (j < g.count(x, y)) {
+          EXPECT_NEAR(gs[j], ref.scores(px, py)[i], 1e-5);
+        }
+      }
+    }
+  }
+  o.stride = 0;
+  EXPECT_THROW(aggregateCosts(sparse, o), Error);
+}
+
+// union_top = K is the exact union; a smaller one keeps the result close on peaked lists.
+TEST(Aggregation, UnionTopKIsExactAndSmallerIsClose) {
+  const SearchWindow win(3, 2);
+  const TopKMatches m = randomMatches(13, 9, 6, win, 23);
+  AggregationOptions o;
+  o.iterations = 3;
+  o.temperature = 0.05f;  // peaked probabilities
+  const TopKMatches exact = aggregateCosts(m, o);
+  o.union_top = 6;
+  const TopKMatches same = aggregateCosts(m, o);
+  o.union_top = 3;
+  const TopKMatches approx = aggregateCosts(m, o);
+  int equal_best = 0;
+  for (int y = 0; y < 9; ++y) {
+    for (int x = 0; x < 13; ++x) {
+      ASSERT_EQ(same.count(x, y), exact.count(x, y));
+      for (int i = 0; i < exact.count(x, y); ++i) {
+        EXPECT_EQ(same.labels(x, y)[i], exact.labels(x, y)[i]);
+        EXPECT_EQ(same.scores(x, y)[i], exact.scores(x, y)[i]);
+      }
+      equal_best += approx.labels(x, y)[0] == exact.labels(x, y)[0];
+    }
+  }
+  EXPECT_GE(equal_best, 0.8 * 13 * 9);
+}
+
 // What makes the aggregated score a confidence: a pixel whose best label its neighbours do not
 // share loses it to the label they agree on, and its aggregated best score drops below the
 // consistent pixels'.

@@ -253,6 +253,56 @@ TEST(FastTopK, IsDeterministic) {
   }
 }
 
+// A masked / strided query gives exactly the full search's lists on the queried pixels (the
+// finest level is a per-pixel function of the coarse ones) and nothing elsewhere; both through
+// the coarse-to-fine path and the exhaustive one (small window).
+TEST(FastTopK, MaskedAndStridedQueriesEqualTheFullSearch) {
+  const int w = 96, h = 64;
+  const FeatureMap a = smoothFeatures(w, h, 32, 8);
+  const FeatureMap b = shifted(a, 7, 3, smoothFeatures(w, h, 32, 58));
+  cv::Mat mask = cv::Mat::zeros(h, w, CV_8U);
+  cv::circle(mask, cv::Point(40, 30), 12, cv::Scalar(255), -1);
+  for (const SearchWindow& win : {SearchWindow(16, 8), SearchWindow(5, 3)}) {
+    TopKSearchOptions o;
+    o.k = 8;
+    o.coarse_k = 10;
+    o.coarsest_max_labels = 60;
+    const TopKMatches full = fastTopK(a, b, win, o);
+    // (stride, mask): grid + mask, the mask alone (a grid of one pixel), a grid alone.
+    for (const auto& [stride, use_mask] : {std::pair{3, true}, {1000, true}, {4, false}}) {
+      TopKSearchOptions q = o;
+      q.query_stride = stride;
+      if (use_mask) q.query_mask = mask;
+      const TopKMatches part = fastTopK(a, b, win, q);
+      int queried = 0;
+      for (int y = 0; y < h; ++y) {
+        for (int x = 0; x < w; ++x) {
+          const bool expect =
+              (x % stride == 0 && y % stride == 0) || (use_mask && mask.at<uint8_t>(y, x));
+          if (!expect) {
+            ASSERT_EQ(part.count(x, y), 0) << x << "," << y;
+            continue;
+          }
+          ++queried;
+          ASSERT_EQ(part.count(x, y), full.count(x, y)) << x << "," << y;
+          for (int i = 0; i < full.count(x, y); ++i) {
+            ASSERT_EQ(part.labels(x, y)[i], full.labels(x, y)[i]);
+            ASSERT_EQ(part.scores(x, y)[i], full.scores(x, y)[i]);
+          }
+        }
+      }
+      EXPECT_GT(queried, 150);
+    }
+  }
+  TopKSearchOptions bad;
+  bad.k = 8;
+  bad.query_mask = cv::Mat::zeros(h + 1, w, CV_8U);
+  EXPECT_THROW(fastTopK(a, b, SearchWindow(16, 8), bad), Error);
+  bad.query_mask = cv::Mat();
+  bad.query_stride = 0;
+  EXPECT_THROW(fastTopK(a, b, SearchWindow(16, 8), bad), Error);
+}
+
 TEST(TopKMatches, BestFlowAndScore) {
   const SearchWindow win(2, 1);
   TopKMatches m(2, 1, 3, win);

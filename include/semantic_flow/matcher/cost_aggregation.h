@@ -30,6 +30,16 @@ struct AggregationOptions {
   // kSoftmax only: p ~ exp(score / temperature). 1 for the network's dot products (its training
   // softmax); descriptors with scores in [-1, 1] (census) need a smaller one.
   float temperature = 1.f;
+  // Each neighbour contributes its best `union_top` labels only (0 = all K: the paper's exact
+  // union). Its lower-ranked labels are then treated like labels it does not hold, which in
+  // kSoftmax mode drops probabilities below its union_top-th one (a small share of the mass
+  // once a list is peaked). Cost is linear in union_top; sf_match_bench measures the
+  // difference to the exact union.
+  int union_top = 10;
+  // Neighbours are spaced `stride` pixels apart (the window spans (window - 1) * stride + 1
+  // pixels), so that matches queried on a stride grid (TopKSearchOptions::query_stride)
+  // aggregate with their grid neighbours. 1 = the paper's dense window.
+  int stride = 1;
 };
 
 // Per-pixel softmax over the stored candidates: scores become probabilities summing to 1 (same
@@ -37,7 +47,8 @@ struct AggregationOptions {
 TopKMatches softmaxNormalise(const TopKMatches& matches, float temperature);
 
 // Runs the aggregation (see the file comment). Neighbours outside the image or without
-// candidates are left out of the average (N counts the others). A union label that would land
+// candidates are left out of the average (N counts the others); a pixel without candidates
+// (not queried) stays without. A union label that would land
 // outside the second image for pixel i is not a candidate of i. The result keeps the input's K
 // and window; in kSoftmax mode its scores are aggregated probabilities.
 TopKMatches aggregateCosts(const TopKMatches& matches,

@@ -92,16 +92,30 @@ struct TopKSearchOptions {
   int coarse_k = 30;
   // Each parent label d is refined to 2d + {-r..r}^2 at the next finer level.
   int refine_radius = 1;
-  // PatchMatch-style passes per level: each pixel evaluates the labels of its 4-neighbours that
-  // it does not hold yet (one label-shift in the label space per pass).
+  // PatchMatch-style passes per coarse level (not the finest): each pixel evaluates the labels
+  // of its 4-neighbours that it does not hold yet (one label-shift in the label space per pass).
   int propagation_passes = 2;
   // Random samples per pixel and pass around its current best label (radius halving from the
-  // window size down to 1), which finds labels the coarse level missed.
+  // window size down to 1), which finds labels the coarser level missed. Coarse levels only.
   int random_samples = 4;
   uint64_t seed = 0x5eed;
+  // The finest level is a pure function of the next coarser one, pixel by pixel, so that a
+  // masked / strided query gives exactly the full search's lists on the queried pixels: every
+  // pixel refines the best `refine_parents` labels of its own parent (0 = all coarse_k) and the
+  // best `neighbour_parents` of the three other parents nearest to it (the neighbours stand in
+  // for the propagation the finest level does not do).
+  int refine_parents = 0;
+  int neighbour_parents = 6;
+  // Which pixels of the first image get matches: every `query_stride`-th pixel in x and y
+  // (x % stride == 0 && y % stride == 0), plus every pixel where `query_mask` (CV_8U of the
+  // image's size; may be empty) is non-zero. The others get count 0. Defaults: every pixel.
+  // The coarse levels are always searched at full density (they are 4x and more smaller).
+  int query_stride = 1;
+  cv::Mat query_mask;
 };
 
 // Coarse-to-fine + propagation search (see the file comment). Deterministic for a given seed.
+// Throws Error on bad input (including a query mask of the wrong size or type).
 TopKMatches fastTopK(const FeatureMap& first, const FeatureMap& second, const SearchWindow& window,
                      const TopKSearchOptions& options = TopKSearchOptions());
 
