@@ -139,6 +139,7 @@ sf_tool(sf_eval eval)
 sf_tool(sf_baseline eval)
 sf_tool(sf_train matcher)
 sf_tool(sf_match_bench matcher eval)
+sf_tool(sf_background_bench background eval io)
 sf_tool(sf_background_bench background eval synthetic io)
 sf_tool(sf_run pipeline eval)
 

@@ -398,7 +398,15 @@ BackgroundFlowResult estimateBackgroundFlow(const cv::Mat& image1, const cv::Mat
   for (size_t i = 0; i < p1.size(); ++i) {
     if (!inliers[i]) continue;
     const Eigen::Vector2d a(p1[i].x, p1[i].y), b(p2[i].x, p2[i].y);
-    g_fwd.push_back(field.disparity(a, b) / std::max(field.delta(a), 1e-6));
+    // Near the epipole g = d / delta is mostly the matches' noise: the range uses matches at
+    // least range_min_delta_px away from it.
+    const double da = field.delta(a);
+    if (da >= o.range_min_delta_px) g_fwd.push_back(field.disparity(a, b) / da);
+  }
+  if (g_fwd.empty()) {
+    r.status = BackgroundStatus::kFailed;
+    r.status_text = "failed: no SIFT inlier farther than range_min_delta_px from the epipole";
+    return r;
   }
   const std::vector<float> steps =
       omegaSteps(g_fwd, sampleValues(r.delta, background, 4), o, &r.reference_delta);
@@ -426,12 +434,14 @@ BackgroundFlowResult estimateBackgroundFlow(const cv::Mat& image1, const cv::Mat
     for (size_t i = 0; i < p1.size(); ++i) {
       if (!inliers[i]) continue;
       const Eigen::Vector2d a(p2[i].x, p2[i].y), b(p1[i].x, p1[i].y);
-      gb.push_back(back.disparity(a, b) / std::max(back.delta(a), 1e-6));
+      const double da = back.delta(a);
+      if (da >= o.range_min_delta_px) gb.push_back(back.disparity(a, b) / da);
     }
     for (int y = 0; y < size.height; y += 4)
       for (int x = 0; x < size.width; x += 4)
         if (mask2.at<uchar>(y, x)) deltas.push_back(back.delta(Eigen::Vector2d(x, y)));
     if (deltas.empty()) deltas.push_back(r.reference_delta);
+    if (gb.empty()) gb.push_back(0.0);
     return makeEpipolarSearch(back, roi2, mask2(roi2), omegaSteps(gb, deltas, o, nullptr), true);
   };
   const BidirectionalSgmResult both = sgmWithLeftRightCheck(

@@ -10,7 +10,8 @@
 //     fitted to up to 50 omegas on the segment from p to o' (background pixels only).
 //  5. Slanted planes (MotionSLIC-like, background/slanted_planes.h) -> dense smooth omega.
 //
-// Omega labels. The range comes from the SIFT inliers' vz-ratios: their g = omega / (1 - omega)
+// Omega labels. The range comes from the SIFT inliers' vz-ratios (those at least
+// range_min_delta_px from the epipole): their g = omega / (1 - omega)
 // = d / delta, between the `range_low_percentile` and `range_high_percentile` percentiles,
 // always including g = 0 (points at infinity), the upper end multiplied by
 // `range_high_factor` and both ends widened by `range_margin_px` at the reference delta (SIFT
@@ -60,6 +61,9 @@ struct BackgroundFlowOptions {
   double range_low_percentile = 0.01, range_high_percentile = 0.99;
   double range_high_factor = 1.5;
   double range_margin_px = 6.0;
+  // Only inliers at least this far from the epipole set the range (g = d / delta is noise
+  // near it).
+  double range_min_delta_px = 60.0;
   double reference_delta_percentile = 0.75;
   int max_labels = 192;
   float lr_tolerance_px = 1.5f;
