@@ -301,8 +301,7 @@ void FrameRenderer::buildShadowGrid() {
   }
 }
 
-float FrameRenderer::sunVisibility(const Vec3& p) const {
-  const Vec3& L = scene_.light.sun_dir;
+float FrameRenderer::visibility(const Vec3& p, const Vec3& L, float max_t) const {
   if (L.y() >= 0.f || grid_nx_ == 0) return 1.f;
   // 2D DDA (Amanatides & Woo) over the grid cells the ray's ground trace crosses, until the ray
   // is above the tallest primitive.
@@ -314,9 +313,10 @@ float FrameRenderer::sunVisibility(const Vec3& p) const {
   const float delta_x = dx > 1e-9f ? 1.f / dx : kInf, delta_z = dz > 1e-9f ? 1.f / dz : kInf;
   float next_x = dx > 1e-9f ? ((step_x > 0 ? (ix + 1 - fx) : (fx - ix)) * delta_x) : kInf;
   float next_z = dz > 1e-9f ? ((step_z > 0 ? (iz + 1 - fz) : (fz - iz)) * delta_z) : kInf;
-  const float t_top = (scene_top_ - p.y()) / L.y();  // where the ray passes the highest point
+  // Up to where the ray passes the highest point (or max_t).
+  const float t_end = std::min((scene_top_ - p.y()) / L.y(), max_t);
   float t_cell = 0.f;
-  while (t_cell <= t_top) {
+  while (t_cell <= t_end) {
     const int cell = iz * grid_nx_ + ix;
     // Lowest point of the ray inside this cell (it rises): primitives whose top is below it
     // cannot be hit here.
@@ -326,7 +326,7 @@ float FrameRenderer::sunVisibility(const Vec3& p) const {
       const Primitive& pr = scene_.primitives[grid_entries_[k].primitive];
       const ObjectXf& ox = objects_[pr.object];
       const Vec3 o = mul(ox.R_lw, p) + ox.t_lw, d = mul(ox.R_lw, L);
-      if (intersect(pr, o, d, 1e-3f, kInf) < kInf) return 0.f;
+      if (intersect(pr, o, d, 1e-3f, max_t) < kInf) return 0.f;
     }
     if (next_x < next_z) {
       t_cell = next_x;
@@ -430,12 +430,19 @@ FrameRenderer::Sample FrameRenderer::shadeRay(double u, double v, float footprin
   if (s.n_world.dot(light.sun_dir) <= 0.f) {
     vis = 0.f;
   } else if (shadows) {
-    vis = sunVisibility(p_world + 0.01f * s.n_world);
+    vis = visibility(p_world + 0.01f * s.n_world, light.sun_dir, kInf);
   }
   out.lit = vis > 0.5f;
+  // Ambient occlusion under cars, signs and canopies: whatever is less than 3 m straight above
+  // an upward-facing surface blocks most of its sky light (grounds the vehicles).
+  float sky = 1.f;
+  if (shadows && s.n_world.y() < -0.7f) {
+    sky = visibility(p_world + 0.01f * s.n_world, Vec3(0.f, -1.f, 0.f), 3.f) > 0.5f ? 1.f : 0.35f;
+    if (sky < 1.f) out.lit = false;  // an edge for the antialiasing pass as well
+  }
   const float m1 = 1.f - std::min(cosv, 1.f), m2 = m1 * m1;
   out.mirror = look.reflectance + look.fresnel * m2 * m2 * m1;
-  out.radiance = shadeSurface(look, s, light, vis);
+  out.radiance = shadeSurface(look, s, light, vis, sky);
   return out;
 }
 

@@ -536,12 +536,13 @@ Eigen::Vector3f environmentRadiance(const Lighting& light, const Eigen::Vector3f
 }
 
 Eigen::Vector3f shadeSurface(const SurfaceLook& look, const SurfaceSample& s, const Lighting& light,
-                             float sun_visibility) {
+                             float sun_visibility, float sky_visibility) {
   const Vec3 n =
       look.tilt_up > 0.f ? Vec3(s.n_world + Vec3(0.f, -look.tilt_up, 0.f)).normalized() : s.n_world;
   const float up = std::max(-n.y(), -1.f);  // 1 facing the sky, -1 facing the ground
   // Sky light from the upper hemisphere plus light bounced off the road.
-  const Vec3 ambient = light.ambient * (0.6f + 0.4f * up) + Vec3(0.06f, 0.06f, 0.055f) * (1.f - up);
+  const Vec3 ambient = light.ambient * ((0.6f + 0.4f * up) * sky_visibility) +
+                       Vec3(0.06f, 0.06f, 0.055f) * (1.f - up);
   const float ndl = std::max(n.dot(light.sun_dir), 0.f) * sun_visibility;
   Vec3 c = look.albedo.cwiseProduct(ambient + light.sun * ndl);
   if (look.reflectance > 0.f || look.fresnel > 0.f) {

@@ -71,7 +71,9 @@ class FrameRenderer {
   Eigen::Vector3f rayDirection(double u, double v) const;  // camera frame, z = 1
   RayHit castDir(const Eigen::Vector3f& d, float u, float v) const;
   Sample shadeRay(double u, double v, float footprint_scale, bool shadows) const;
-  float sunVisibility(const Eigen::Vector3f& p_world) const;
+  // 1 when the ray from p_world in direction dir (unit, rising: dir.y < 0) reaches max_t (or
+  // clears the scene) without a hit, else 0.
+  float visibility(const Eigen::Vector3f& p_world, const Eigen::Vector3f& dir, float max_t) const;
   void buildTiles();
   void buildShadowGrid();
 

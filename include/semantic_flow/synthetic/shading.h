@@ -45,9 +45,10 @@ Eigen::Vector3f skyRadiance(const Lighting& light, const Eigen::Vector3f& dir);
 // buildings and road below it (a direction-only function, like an environment map).
 Eigen::Vector3f environmentRadiance(const Lighting& light, const Eigen::Vector3f& dir);
 
-// Outgoing radiance of a surface point; `sun_visibility` in [0, 1] (0 = in shadow).
+// Outgoing radiance of a surface point; `sun_visibility` in [0, 1] (0 = in shadow),
+// `sky_visibility` scales the ambient sky light (ambient occlusion).
 Eigen::Vector3f shadeSurface(const SurfaceLook& look, const SurfaceSample& s, const Lighting& light,
-                             float sun_visibility);
+                             float sun_visibility, float sky_visibility = 1.f);
 
 }  // namespace synthetic
 }  // namespace semantic_flow
