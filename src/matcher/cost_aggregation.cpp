@@ -198,7 +198,9 @@ void aggregateOnce(const TopKMatches& in, const std::vector<float>& values,
           for (; next_row <= y_hi; ++next_row) horizontal(next_row, ring[next_row % ring_rows]);
           for (int x = 0; x < w; ++x) {
             if (in.count(x, y) == 0) {  // not queried: stays without candidates
-              out.setCount(x, y, 0);
+              // (Clearing only when needed: a strided query leaves most pixels empty, and
+              // rewriting their K slots every iteration was most of its aggregation time.)
+              if (out.count(x, y) != 0) out.setCount(x, y, 0);
               continue;
             }
             acc.reset();
