@@ -99,7 +99,7 @@ Eigen::Vector3f PhotoTextureSet::sample(int i, float s, float t, float footprint
   auto at = [&](int l) {
     const cv::Mat& m = pyr[l];
     // Texel centres at half-integers; row 0 is the top of the photo (t grows downwards, like y).
-    return bilinearWrap(m, s * m.cols - 0.5f, t * width * m.cols / pyr.front().cols - 0.5f);
+    return bilinearWrap(m, s * m.cols - 0.5f, t * m.cols - 0.5f);  // square texels
   };
   const Eigen::Vector3f c0 = at(l0);
   return a > 0.f ? Eigen::Vector3f(c0 * (1.f - a) + at(l1) * a) : c0;

@@ -829,9 +829,10 @@ class SceneBuilder {
           const int from = rng_.chance(0.5) ? 1 : -1;  // coming from +x or -x
           const double heading = -from * 0.5 * kPi;
           const int turn = static_cast<int>(std::ceil(0.5 * kPi / std::abs(yaw)));
+          // It is 30 m out at frame `start` and begins the turn ~5 m from the main road's axis.
           const double start = rng_.uniform(0.0, std::max(1.0, frames_ - 10.0));
           place(drive(from * (30.0 + v * start), mid - from * lane_off, heading, v, yaw,
-                      static_cast<int>(start / 1.0) + 30.0 / v, turn),
+                      start + 25.0 / v, turn),
                 ObjectState::kMoving);
         }
       }
