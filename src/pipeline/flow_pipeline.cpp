@@ -245,6 +245,14 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
   PipelineResult out;
   out.seconds.features = feature_seconds;
 
+  // Instances of frame 1 (after the erosion / dilation parameter).
+  const std::vector<int> ids = a.instances.empty() ? std::vector<int>() : instanceIds(a.instances);
+  std::vector<cv::Mat> masks;
+  cv::Mat foreground = cv::Mat::zeros(size, CV_8U);
+  for (int id : ids) {
+    masks.push_back(objectMask(a.instances, id, options_.mask_erosion_px));
+    foreground |= masks.back();
+  }
   // 2. Matching: top-K, aggregation, confident selection.
   auto t0 = Clock::now();
   AggregationOptions agg = options_.aggregation;
@@ -257,8 +265,17 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
     object_opts.cost.cost_per_score = 256.f;
     background_opts.cost.cost_per_score = 256.f;
   }
+  // Matches are needed densely inside the instance masks (each object's F and fallback) and
+  // only sparsely elsewhere (the background's F comes from SIFT; its costs from the features):
+  // query the masks (dilated) fully and the rest on a grid of match_stride pixels.
+  TopKSearchOptions topk_opts = options_.topk;
+  if (options_.match_stride > 1) {
+    topk_opts.query_stride = options_.match_stride;
+    cv::dilate(foreground, topk_opts.query_mask,
+               cv::getStructuringElement(cv::MORPH_RECT, cv::Size(9, 9)));
+  }
   const TopKMatches topk =
-      fastTopK(a.features, b.features, SearchWindow::forImageWidth(size.width), options_.topk);
+      fastTopK(a.features, b.features, SearchWindow::forImageWidth(size.width), topk_opts);
   const TopKMatches aggregated = aggregateCosts(topk, agg);
   cv::Mat confidence = bestScoreConfidence(aggregated);
   const ConfidentMatches confident =
@@ -266,13 +283,6 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
   out.seconds.matching = since(t0);
 
   // 3. Background.
-  const std::vector<int> ids = a.instances.empty() ? std::vector<int>() : instanceIds(a.instances);
-  std::vector<cv::Mat> masks;
-  cv::Mat foreground = cv::Mat::zeros(size, CV_8U);
-  for (int id : ids) {
-    masks.push_back(objectMask(a.instances, id, options_.mask_erosion_px));
-    foreground |= masks.back();
-  }
   t0 = Clock::now();
   const BackgroundFlowResult bg =
       estimateBackgroundFlow(a.image, b.image, a.features, b.features, foreground, a.K,
@@ -358,6 +368,14 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
   out.seconds.interpolation = since(t0);
 
   // Back to the input resolution.
+  // Pixels off the query grid have no candidates: give them their grid pixel's confidence.
+  const int st = std::max(1, options_.match_stride);
+  for (int y = 0; y < confidence.rows; ++y) {
+    float* c = confidence.ptr<float>(y);
+    const float* g = confidence.ptr<float>(y - y % st);
+    for (int x = 0; x < confidence.cols; ++x)
+      if (c[x] != c[x]) c[x] = g[x - x % st];
+  }
   cv::patchNaNs(confidence, 0.0);
   if (agg.mode == AggregationMode::kRawScore)
     cv::normalize(confidence, confidence, 0, 1, cv::NORM_MINMAX);

@@ -29,6 +29,9 @@ void addPipelineArguments(CliArgs& args) {
               std::to_string(d.aggregation.window))
       .option("confident-fraction", "F", "share of confident pixels (paper: 0.6)", false,
               std::to_string(d.confident_fraction))
+      .option("match-stride", "N",
+              "network matches outside the instance masks on an N-pixel grid (1 = every pixel)",
+              false, std::to_string(d.match_stride))
       .option("p1", "P1", "SGM small-step penalty (paper: 32)", false,
               std::to_string(d.object.sgm.p1))
       .option("p2", "P2", "SGM jump penalty (paper: 256)", false, std::to_string(d.object.sgm.p2))
@@ -64,6 +67,8 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   o.aggregation.iterations = args.getInt("aggregation-iterations");
   o.aggregation.window = args.getInt("aggregation-window");
   o.confident_fraction = args.getDouble("confident-fraction");
+  o.match_stride = args.getInt("match-stride");
+  if (o.match_stride < 1) throw Error("--match-stride must be >= 1");
   for (SgmParams* sgm : {&o.object.sgm, &o.background.sgm}) {
     sgm->p1 = args.getInt("p1");
     sgm->p2 = args.getInt("p2");

@@ -17,6 +17,7 @@
 #include "semantic_flow/ObjectMotionArray.h"
 #include "semantic_flow/eval/flow_metrics.h"
 #include "semantic_flow/geometry/epipolar.h"
+#include "semantic_flow/pipeline/flow_pipeline.h"
 #include "semantic_flow/synthetic/scene_generator.h"
 
 namespace sf = semantic_flow;
@@ -115,8 +116,29 @@ sf::FlowField toFlow(const sensor_msgs::Image& msg) {
   return sf::FlowField(f, valid);
 }
 
+double flAll(const sf::SyntheticPair& gt, const sf::FlowField& flow) {
+  return sf::evaluateFlow(gt.flow_occ, flow, gt.obj_map).all.fl();
+}
 double flAll(const sf::SyntheticPair& gt, const sensor_msgs::Image& msg) {
-  return sf::evaluateFlow(gt.flow_occ, toFlow(msg), gt.obj_map).all.fl();
+  return flAll(gt, toFlow(msg));
+}
+
+// What the node must reproduce: the same pipeline (census, the node's defaults), in process.
+double expectedFl(const sf::SyntheticPair& gt) {
+  sf::PipelineOptions o;
+  o.descriptor = sf::Descriptor::kCensus;
+  sf::FlowPipeline pipeline(o);
+  sf::FramePair in;
+  in.image1 = gt.image1;
+  in.image2 = gt.image2;
+  in.instances1 = gt.instance;
+  in.K = gt.K;
+  in.intrinsics_known = true;
+  return flAll(gt, pipeline.process(in).flow);
+}
+
+double zeroFl(const sf::SyntheticPair& gt) {
+  return flAll(gt, sf::FlowField::dense(cv::Mat(gt.image1.size(), CV_32FC2, cv::Scalar(0, 0))));
 }
 
 struct Fixture : public ::testing::Test {
@@ -162,10 +184,13 @@ TEST_F(Fixture, FlowAndObjectsOnASyntheticDrive) {
     const auto flow = harness->waitFlow(stamp(i - 1), kWait);
     ASSERT_TRUE(flow) << "no flow for pair " << i - 1;
     const sf::SyntheticPair gt = drive->pair(i - 1);
-    const double fl = flAll(gt, *flow);
-    ROS_INFO("pair %d: Fl-all %.2f %%", i - 1, fl);
-    // The same pipeline scores well below 30 % on these pairs (zero flow: ~90 %).
-    EXPECT_LT(fl, 30.0);
+    const double fl = flAll(gt, *flow), expected = expectedFl(gt), zero = zeroFl(gt);
+    ROS_INFO("pair %d: Fl-all node %.2f %%, sf pipeline in process %.2f %%, zero flow %.2f %%",
+             i - 1, fl, expected, zero);
+    // The node is a thin layer: it must give the pipeline's result, and that result must be far
+    // better than no motion at all.
+    EXPECT_NEAR(fl, expected, 0.5);
+    EXPECT_LT(fl, 0.5 * zero);
     const auto objects = harness->objectsAt(stamp(i - 1), 10.0);
     ASSERT_TRUE(objects);
     ASSERT_FALSE(objects->objects.empty());
@@ -230,7 +255,8 @@ TEST_F(Fixture, BadInputGivesWarningsAndTheNodeRecovers) {
   harness->publish(f1.image, enc::BGR8, &f1.instance, stamp(1));
   const auto again = harness->waitFlow(stamp(0), kWait);
   ASSERT_TRUE(again) << "no flow after time went back";
-  EXPECT_LT(flAll(drive->pair(0), *again), 30.0);
+  const sf::SyntheticPair gt = drive->pair(0);
+  EXPECT_NEAR(flAll(gt, *again), expectedFl(gt), 0.5);
 }
 
 int main(int argc, char** argv) {

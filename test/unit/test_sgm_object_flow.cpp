@@ -24,7 +24,7 @@ struct PlaneScene {
   // 4 a d (x/f)^2 < 1 for |x/f| <= 0.31).
   double d = 6.0, a = 0.35;
   cv::Rect object{50, 30, 80, 50};
-  int dim = 24;
+  int dim = 48;  // enough random channels that the texture has no repeats within the search range
   std::vector<Eigen::Vector3d> freq;  // per feature channel: (fx, fy, phase)
 
   explicit PlaneScene(const sf::RigidMotion& m) : motion(m) {

@@ -43,6 +43,9 @@ struct PipelineOptions {
   TopKSearchOptions topk;
   AggregationOptions aggregation;
   double confident_fraction = 0.6;
+  // Outside the (dilated) instance masks, matches are computed on this grid only; 1 = every
+  // pixel as in the paper (the background's own costs are computed densely by its SGM stage).
+  int match_stride = 4;
   // Masks: > 0 erodes, < 0 dilates every instance by that many pixels before use.
   int mask_erosion_px = 0;
   ObjectFlowOptions object;

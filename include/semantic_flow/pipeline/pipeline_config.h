@@ -12,7 +12,7 @@ namespace semantic_flow {
 std::string defaultModelPath();
 
 // Declares --model, --descriptor, --precision, --scale, --top-k, --aggregation-iterations,
-// --aggregation-window, --confident-fraction, --p1, --p2, --ransac-threshold,
+// --aggregation-window, --confident-fraction, --match-stride, --p1, --p2, --ransac-threshold,
 // --mask-erosion, --superpixel-size, --extrapolation-samples.
 void addPipelineArguments(CliArgs& args);
 // Reads them back (defaults = the paper's). Throws semantic_flow::Error on bad values.

@@ -1,0 +1,88 @@
+#include <gtest/gtest.h>
+
+#include <opencv2/imgproc.hpp>
+
+#include "semantic_flow/error.h"
+#include "semantic_flow/eval/flow_metrics.h"
+#include "semantic_flow/pipeline/flow_pipeline.h"
+#include "semantic_flow/synthetic/scene_generator.h"
+
+namespace sf = semantic_flow;
+
+namespace {
+
+sf::PipelineOptions censusOptions() {
+  sf::PipelineOptions o;
+  o.descriptor = sf::Descriptor::kCensus;  // no model file needed
+  return o;
+}
+
+sf::FramePair toInput(const sf::SyntheticPair& p) {
+  sf::FramePair in;
+  in.image1 = p.image1;
+  in.image2 = p.image2;
+  in.instances1 = p.instance;
+  in.K = p.K;
+  in.intrinsics_known = true;
+  return in;
+}
+
+}  // namespace
+
+TEST(FlowPipeline, BeatsZeroFlowByFarOnASyntheticDrive) {
+  const sf::SyntheticPair p = sf::generatePair(5, 0, cv::Size(414, 125));
+  sf::FlowPipeline pipeline(censusOptions());
+  const sf::PipelineResult r = pipeline.process(toInput(p));
+  ASSERT_EQ(r.flow.size(), p.image1.size());
+  EXPECT_EQ(cv::countNonZero(r.flow.valid), p.image1.size().area());  // dense
+  const sf::FlowErrorSummary ours = sf::evaluateFlow(p.flow_occ, r.flow, p.obj_map);
+  const sf::FlowField zero =
+      sf::FlowField::dense(cv::Mat(p.image1.size(), CV_32FC2, cv::Scalar(0, 0)));
+  const sf::FlowErrorSummary none = sf::evaluateFlow(p.flow_occ, zero, p.obj_map);
+  EXPECT_LT(ours.all.fl(), 0.5 * none.all.fl())
+      << "ours " << ours.all.fl() << " zero " << none.all.fl();
+  // Reports: background first, then every instance of frame 1.
+  ASSERT_GE(r.objects.size(), 1u);
+  EXPECT_EQ(r.objects[0].instance_id, 0);
+  EXPECT_EQ(r.objects.size(), 1 + p.objects.size());
+  EXPECT_EQ(r.confidence.size(), p.image1.size());
+  EXPECT_GT(r.seconds.total, 0.0);
+}
+
+TEST(FlowPipeline, StreamingGivesTheSameFlowAsPairs) {
+  const sf::SyntheticPair p = sf::generatePair(6, 0, cv::Size(320, 96));
+  sf::FlowPipeline streaming(censusOptions()), pairwise(censusOptions());
+  EXPECT_FALSE(streaming.push(p.image1, p.instance, p.K, true).has_value());  // first frame
+  const auto r1 = streaming.push(p.image2, cv::Mat(), p.K, true);
+  ASSERT_TRUE(r1.has_value());
+  const sf::PipelineResult r2 = pairwise.process(toInput(p));
+  EXPECT_EQ(cv::norm(r1->flow.flow, r2.flow.flow, cv::NORM_INF), 0.0);
+  // A size change restarts the stream.
+  cv::Mat small;
+  cv::resize(p.image1, small, cv::Size(160, 48));
+  EXPECT_FALSE(streaming.push(small, cv::Mat(), p.K, true).has_value());
+}
+
+TEST(FlowPipeline, IdenticalFramesGiveZeroFlow) {
+  const sf::SyntheticPair p = sf::generatePair(7, 0, cv::Size(320, 96));
+  sf::FramePair in = toInput(p);
+  in.image2 = p.image1;
+  sf::FlowPipeline pipeline(censusOptions());
+  const sf::PipelineResult r = pipeline.process(in);
+  EXPECT_LT(cv::norm(cv::mean(r.flow.flow)), 0.25);
+}
+
+TEST(FlowPipeline, BadInputIsAClearError) {
+  const sf::SyntheticPair p = sf::generatePair(8, 0, cv::Size(160, 48));
+  sf::FlowPipeline pipeline(censusOptions());
+  sf::FramePair in = toInput(p);
+  in.instances1 = cv::Mat::zeros(10, 10, CV_16U);
+  EXPECT_THROW(pipeline.process(in), sf::Error);
+  in = toInput(p);
+  in.image2 = cv::Mat::zeros(20, 20, CV_8UC3);
+  EXPECT_THROW(pipeline.process(in), sf::Error);
+  sf::PipelineOptions net;  // the network without a model file
+  EXPECT_THROW(sf::FlowPipeline{net}, sf::Error);
+  net.model_path = "/nonexistent/model.sfnet";
+  EXPECT_THROW(sf::FlowPipeline{net}, sf::Error);
+}
