@@ -7,7 +7,7 @@
   <arg name="instances" default="instances"/>
   <arg name="camera_info" default="camera_info"/>
   <arg name="namespace" default="semantic_flow"/>
-  <arg name="model" default="$(find semantic_flow)/models/matcher.sfnet"/>
+  <arg name="model" default="$(find semantic_flow)/models/matcher_synthetic.sfnet"/>
   <arg name="descriptor" default="network"/>
   <arg name="precision" default="bf16"/>
   <arg name="use_masks" default="true"/>

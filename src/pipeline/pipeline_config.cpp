@@ -11,13 +11,14 @@
 namespace semantic_flow {
 
 std::string defaultModelPath() {
-  return std::string(SF_MODEL_DIR) + "/matcher.sfnet";
+  return std::string(SF_MODEL_DIR) + "/matcher_synthetic.sfnet";
 }
 
 void addPipelineArguments(CliArgs& args) {
   const PipelineOptions d;
-  args.option("model", "FILE", "matcher weights (default: the committed models/matcher.sfnet)",
-              false, defaultModelPath())
+  args.option("model", "FILE",
+              "matcher weights (default: the committed models/matcher_synthetic.sfnet)", false,
+              defaultModelPath())
       .option("descriptor", "network|census", "matching features", false, "network")
       .option("precision", "fp32|bf16", "network precision", false, "bf16")
       .option("scale", "S", "processing scale of the input (1 = full resolution)", false,
