@@ -7,7 +7,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 skip_install=0
 out=_demo
-count=8
+count=4
 while [ $# -gt 0 ]; do
   case "$1" in
     --skip-install) skip_install=1 ;;
@@ -22,10 +22,10 @@ done
 bin=_build/bin
 rm -rf "$out"
 "$bin/sf_scenes" --seed 2016 --count "$count" --out "$out/scenes"
-if [ -x "$bin/sf_run" ]; then
-  "$bin/sf_run" --input "$out/scenes" --output "$out/semantic_flow"
-  echo "== semantic_flow"; "$bin/sf_eval" --gt "$out/scenes" --result "$out/semantic_flow"
-fi
+# Half resolution keeps the demo to a few minutes on a 2-core machine (see README, Figures).
+"$bin/sf_run" --input "$out/scenes" --output "$out/semantic_flow" --scale 0.5
+echo "== semantic_flow (per-frame accuracy: sf_eval --per-image)"
+"$bin/sf_eval" --gt "$out/scenes" --result "$out/semantic_flow" --per-image
 for m in dis deepflow; do
   "$bin/sf_baseline" --method "$m" --input "$out/scenes" --output "$out/$m"
   echo "== OpenCV $m"; "$bin/sf_eval" --gt "$out/scenes" --result "$out/$m"
