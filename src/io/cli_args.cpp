@@ -165,4 +165,13 @@ std::string CliArgs::usage() const {
   return os.str();
 }
 
+int runTool(const char* name, int (*body)(int, char**), int argc, char** argv) {
+  try {
+    return body(argc, argv);
+  } catch (const std::exception& e) {
+    std::cerr << name << ": " << e.what() << "\n";
+    return 1;
+  }
+}
+
 }  // namespace semantic_flow

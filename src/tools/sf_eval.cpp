@@ -202,10 +202,5 @@ int run(int argc, char** argv) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  try {
-    return run(argc, argv);
-  } catch (const std::exception& e) {
-    std::cerr << "sf_eval: " << e.what() << '\n';
-    return 1;
-  }
+  return sf::runTool("sf_eval", run, argc, argv);
 }

@@ -116,10 +116,5 @@ int run(int argc, char** argv) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  try {
-    return run(argc, argv);
-  } catch (const std::exception& e) {
-    std::fprintf(stderr, "sf_run: %s\n", e.what());
-    return 1;
-  }
+  return sf::runTool("sf_run", run, argc, argv);
 }

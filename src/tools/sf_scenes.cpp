@@ -158,10 +158,5 @@ int run(int argc, char** argv) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  try {
-    return run(argc, argv);
-  } catch (const std::exception& e) {
-    std::cerr << "sf_scenes: " << e.what() << "\n";
-    return 1;
-  }
+  return sf::runTool("sf_scenes", run, argc, argv);
 }

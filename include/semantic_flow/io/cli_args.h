@@ -64,4 +64,8 @@ class CliArgs {
   std::map<std::string, std::string> values_;  // given on the command line
 };
 
+// A tool's main(): runs `body` and turns any exception into "name: message" on stderr and exit
+// code 1, so every sf_* tool fails the same clear way.
+int runTool(const char* name, int (*body)(int, char**), int argc, char** argv);
+
 }  // namespace semantic_flow
