@@ -226,13 +226,7 @@ void aggregateOnce(const TopKMatches& in, const std::vector<float>& values,
             }
             const int n = std::min(k, size);
             selectBestPrefix(buffer.data(), size, n, std::min(n, per_neighbour), sorted);
-            float* s = out.scores(x, y);
-            int32_t* lb = out.labels(x, y);
-            for (int i = 0; i < n; ++i) {
-              s[i] = buffer[i].score;
-              lb[i] = buffer[i].label;
-            }
-            out.setCount(x, y, n);
+            detail::storeCandidates(out, x, y, buffer.data(), n);
           }
         }
       },

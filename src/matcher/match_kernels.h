@@ -23,6 +23,7 @@
 
 #include "semantic_flow/error.h"
 #include "semantic_flow/matcher/feature_map.h"
+#include "semantic_flow/matcher/topk_matches.h"
 
 namespace semantic_flow {
 namespace detail {
@@ -147,6 +148,17 @@ struct Candidate {
 
 inline bool operator<(const Candidate& a, const Candidate& b) {
   return better(a.score, a.label, b.score, b.label);
+}
+
+// Stores the first n candidates (already ordered best first) as pixel (x, y)'s top-K list.
+inline void storeCandidates(TopKMatches& out, int x, int y, const Candidate* c, int n) {
+  float* scores = out.scores(x, y);
+  int32_t* labels = out.labels(x, y);
+  for (int i = 0; i < n; ++i) {
+    scores[i] = c[i].score;
+    labels[i] = c[i].label;
+  }
+  out.setCount(x, y, n);
 }
 
 // Moves the best n of c[0, size) to its front. sorted: fully ordered best first; otherwise

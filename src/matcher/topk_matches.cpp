@@ -308,13 +308,7 @@ class Scratch {
     const int size = static_cast<int>(scored.size());
     const int n = std::min(out.k(), size);
     detail::selectBest(scored.data(), size, n, sorted);
-    float* sc = out.scores(x, y);
-    int32_t* lb = out.labels(x, y);
-    for (int i = 0; i < n; ++i) {
-      sc[i] = scored[i].score;
-      lb[i] = scored[i].label;
-    }
-    out.setCount(x, y, n);
+    detail::storeCandidates(out, x, y, scored.data(), n);
   }
 
   std::vector<Candidate> scored;
