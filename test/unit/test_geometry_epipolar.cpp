@@ -3,22 +3,16 @@
 
 #include <gtest/gtest.h>
 
+#include "geometry_test_camera.h"
+
 #include "semantic_flow/error.h"
 #include "semantic_flow/geometry/epipolar.h"
 
 namespace semantic_flow {
 namespace {
 
-Eigen::Matrix3d kittiK() {
-  Eigen::Matrix3d K;
-  K << 721.5, 0, 609.6, 0, 721.5, 172.9, 0, 0, 1;
-  return K;
-}
-
-Eigen::Vector2d project(const Eigen::Matrix3d& K, const Eigen::Vector3d& X) {
-  const Eigen::Vector3d x = K * X;
-  return x.hnormalized();
-}
+using test::kittiK;
+using test::project;
 
 TEST(Epipolar, SkewIsCrossProduct) {
   const Eigen::Vector3d v(0.3, -1.2, 2.5), w(-0.7, 0.4, 1.1);

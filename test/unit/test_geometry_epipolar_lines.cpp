@@ -1,5 +1,7 @@
 #include <gtest/gtest.h>
 
+#include "geometry_test_camera.h"
+
 #include <cmath>
 #include <random>
 
@@ -11,16 +13,8 @@ namespace sf = semantic_flow;
 
 namespace {
 
-Eigen::Matrix3d kittiK() {
-  Eigen::Matrix3d K;
-  K << 721.5, 0, 609.6, 0, 721.5, 172.9, 0, 0, 1;
-  return K;
-}
-
-Eigen::Vector2d project(const Eigen::Matrix3d& K, const Eigen::Vector3d& X) {
-  const Eigen::Vector3d x = K * X;
-  return x.head<2>() / x(2);
-}
+using semantic_flow::test::kittiK;
+using semantic_flow::test::project;
 
 struct Correspondence {
   Eigen::Vector2d p1, p2;

@@ -2,6 +2,8 @@
 // two-view data.
 #include <gtest/gtest.h>
 
+#include "geometry_test_camera.h"
+
 #include <cmath>
 #include <random>
 #include <vector>
@@ -13,11 +15,7 @@
 namespace semantic_flow {
 namespace {
 
-Eigen::Matrix3d kittiK() {
-  Eigen::Matrix3d K;
-  K << 721.5, 0, 609.6, 0, 721.5, 172.9, 0, 0, 1;
-  return K;
-}
+using test::kittiK;
 
 struct TwoViews {
   std::vector<cv::Point2f> p1, p2;          // what the estimator sees
