@@ -15,6 +15,14 @@ if(TCMALLOC_LIB)
   target_link_libraries(semantic_flow_node PRIVATE ${TCMALLOC_LIB})
 endif()
 
+# sf_bag: writes rosbags from drives, pairs or synthetic drives. Its core (src/ros/bag_*.cpp) is a
+# library so test_bag_writer can write and read back a bag.
+add_library(semantic_flow_bag STATIC src/ros/bag_sources.cpp src/ros/bag_writer.cpp)
+target_include_directories(semantic_flow_bag PUBLIC ${catkin_INCLUDE_DIRS})
+target_link_libraries(semantic_flow_bag PUBLIC sf_synthetic sf_io ${catkin_LIBRARIES})
+sf_tool(sf_bag)
+target_link_libraries(sf_bag PRIVATE semantic_flow_bag)
+
 install(TARGETS semantic_flow_nodelet semantic_flow_node
   ARCHIVE DESTINATION ${CATKIN_PACKAGE_LIB_DESTINATION}
   LIBRARY DESTINATION ${CATKIN_PACKAGE_LIB_DESTINATION}
@@ -26,8 +34,18 @@ if(CATKIN_ENABLE_TESTING)
   find_package(roslaunch REQUIRED)
   file(GLOB SF_LAUNCH_FILES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/launch/*.launch)
   foreach(launch ${SF_LAUNCH_FILES})
-    roslaunch_add_file_check(${launch})
+    if(launch MATCHES "/play_bag.launch$")
+      # bag:= has no default (it is the one thing a user must give); the check only parses.
+      roslaunch_add_file_check(${launch} bag:=/tmp/check.bag)
+    else()
+      roslaunch_add_file_check(${launch})
+    endif()
   endforeach()
+  # gtest without a master: sf_bag's writer, round trip through rosbag::View.
+  catkin_add_gtest(test_bag_writer test/ros/test_bag_writer.cpp)
+  if(TARGET test_bag_writer)
+    target_link_libraries(test_bag_writer semantic_flow_bag)
+  endif()
   file(GLOB SF_ROSTESTS CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/test/ros/*.test)
   foreach(t ${SF_ROSTESTS})
     get_filename_component(name ${t} NAME_WE)
