@@ -16,6 +16,12 @@
   <arg name="mask_timeout" default="1.0"/>
   <arg name="always_subscribe" default="false"/>
   <arg name="processing_scale" default="1.0"/>
+  <!-- tf: a fixed frame (odom, map, world) enables the ego-motion prior; empty = off -->
+  <arg name="fixed_frame" default=""/>
+  <arg name="tf_timeout" default="0.1"/>
+  <arg name="max_cloud_depth" default="80.0"/>
+  <arg name="cloud_stride" default="2"/>
+  <arg name="marker_size" default="2.0"/>
 
   <group ns="$(arg namespace)">
     <node if="$(arg start_manager)" pkg="nodelet" type="nodelet" name="$(arg manager)"
@@ -34,6 +40,11 @@
       <param name="mask_timeout" value="$(arg mask_timeout)"/>
       <param name="always_subscribe" value="$(arg always_subscribe)"/>
       <param name="processing_scale" value="$(arg processing_scale)"/>
+      <param name="fixed_frame" value="$(arg fixed_frame)"/>
+      <param name="tf_timeout" value="$(arg tf_timeout)"/>
+      <param name="max_cloud_depth" value="$(arg max_cloud_depth)"/>
+      <param name="cloud_stride" value="$(arg cloud_stride)"/>
+      <param name="marker_size" value="$(arg marker_size)"/>
     </node>
   </group>
 </launch>

@@ -170,8 +170,8 @@ bool fitLine(const std::vector<double>& d, const std::vector<double>& w, double 
 
 BackgroundGeometry estimateBackgroundGeometry(const cv::Mat& image1, const cv::Mat& image2,
                                               const cv::Mat& foreground, const Eigen::Matrix3d& K,
-                                              bool intrinsics_known,
-                                              const BackgroundFlowOptions& o) {
+                                              bool intrinsics_known, const BackgroundFlowOptions& o,
+                                              const Eigen::Matrix3d* prior_F) {
   const auto t0 = Clock::now();
   if (image1.empty() || image2.size() != image1.size()) {
     throw Error("estimateBackgroundGeometry: the two images must be non-empty and of one size");
@@ -191,7 +191,7 @@ BackgroundGeometry estimateBackgroundGeometry(const cv::Mat& image1, const cv::M
   }
   BackgroundGeometry g;
   siftMatches(g1, g2, sift_mask, o, g.p1, g.p2);
-  g.fit = estimateFundamental(g.p1, g.p2, o.fundamental);
+  g.fit = estimateFundamental(g.p1, g.p2, o.fundamental, prior_F);
   if (intrinsics_known) {
     g.has_essential = true;
     g.essential = estimateEssential(g.p1, g.p2, K, o.fundamental);
@@ -208,6 +208,20 @@ const char* toString(BackgroundStatus s) {
       return "degenerate";
     case BackgroundStatus::kFailed:
       return "failed";
+  }
+  return "?";
+}
+
+const char* toString(EgoPriorUse u) {
+  switch (u) {
+    case EgoPriorUse::kNone:
+      return "none";
+    case EgoPriorUse::kRankedLower:
+      return "ranked_lower";
+    case EgoPriorUse::kSelected:
+      return "selected";
+    case EgoPriorUse::kFallback:
+      return "fallback";
   }
   return "?";
 }
@@ -309,7 +323,8 @@ cv::Mat extrapolateOmega(const cv::Mat& omega, const cv::Mat& delta, const cv::M
 BackgroundFlowResult estimateBackgroundFlow(const cv::Mat& image1, const cv::Mat& image2,
                                             const FeatureMap& f1, const FeatureMap& f2,
                                             const cv::Mat& foreground, const Eigen::Matrix3d& K,
-                                            bool intrinsics_known, const BackgroundFlowOptions& o) {
+                                            bool intrinsics_known, const BackgroundFlowOptions& o,
+                                            const Eigen::Matrix3d* prior_F) {
   const cv::Size size = image1.size();
   if (image1.empty() || image2.size() != size) {
     throw Error("estimateBackgroundFlow: the two images must be non-empty and of one size");
@@ -342,7 +357,9 @@ BackgroundFlowResult estimateBackgroundFlow(const cv::Mat& image1, const cv::Mat
   }
 
   // ---- 1. SIFT on the background, F (and E)
-  BackgroundGeometry geo = estimateBackgroundGeometry(g1, g2, foreground, K, intrinsics_known, o);
+  const bool have_prior = prior_F && prior_F->allFinite() && prior_F->norm() > 0;
+  BackgroundGeometry geo = estimateBackgroundGeometry(g1, g2, foreground, K, intrinsics_known, o,
+                                                      have_prior ? prior_F : nullptr);
   const std::vector<cv::Point2f>& p1 = geo.p1;
   const std::vector<cv::Point2f>& p2 = geo.p2;
   r.sift_matches = static_cast<int>(p1.size());
@@ -352,7 +369,15 @@ BackgroundFlowResult estimateBackgroundFlow(const cv::Mat& image1, const cv::Mat
   r.seconds.matching = geo.seconds;
 
   const bool use_e = o.flow_from_essential && r.has_essential && r.essential.ok();
-  if (!r.fit.ok() && !use_e) {
+  // The prior stands in for a failed SIFT estimate (before the homography: a prior with a
+  // translation says there is depth to estimate).
+  const bool use_prior = !r.fit.ok() && !use_e && have_prior;
+  if (have_prior) {
+    r.prior_use = use_prior ? EgoPriorUse::kFallback
+                            : (r.fit.from_prior && !use_e ? EgoPriorUse::kSelected
+                                                          : EgoPriorUse::kRankedLower);
+  }
+  if (!r.fit.ok() && !use_e && !use_prior) {
     if (r.fit.status == FitStatus::Degenerate && p1.size() >= 4) {
       // No translation (or none measurable): one homography maps the background.
       std::vector<uchar> inl;
@@ -377,8 +402,21 @@ BackgroundFlowResult estimateBackgroundFlow(const cv::Mat& image1, const cv::Mat
     r.status_text = std::string("failed: F ") + toString(r.fit.status) + ": " + r.fit.reason;
     return r;
   }
-  const std::vector<uint8_t>& inliers = use_e ? r.essential.inliers : r.fit.inliers;
-  r.F_used = use_e ? fundamentalFromEssential(r.essential.E, K, K) : r.fit.F;
+  std::vector<uint8_t> prior_inliers;
+  if (use_prior) {
+    // The SIFT matches within the inlier threshold of the prior's lines set the omega range.
+    std::vector<Eigen::Vector2d> a, b;
+    for (size_t i = 0; i < p1.size(); ++i) {
+      a.emplace_back(p1[i].x, p1[i].y);
+      b.emplace_back(p2[i].x, p2[i].y);
+    }
+    const double thr2 = o.fundamental.inlier_threshold_px * o.fundamental.inlier_threshold_px;
+    for (double e : squaredEpipolarErrors(*prior_F, a, b)) prior_inliers.push_back(e <= thr2);
+  }
+  const std::vector<uint8_t>& inliers =
+      use_e ? r.essential.inliers : (use_prior ? prior_inliers : r.fit.inliers);
+  r.F_used = use_e ? fundamentalFromEssential(r.essential.E, K, K)
+                   : (use_prior ? Eigen::Matrix3d(*prior_F / prior_F->norm()) : r.fit.F);
 
   // ---- 2. lines through the epipole, omega labels
   auto t0 = Clock::now();
@@ -459,12 +497,21 @@ BackgroundFlowResult estimateBackgroundFlow(const cv::Mat& image1, const cv::Mat
   r.flow_sgm = flowFromOmega(field, r.omega_sgm);
   r.seconds.sgm = since(t0);
   std::ostringstream text;
-  text << "ok: " << (use_e ? "E" : "F") << " from "
-       << (use_e ? r.essential.num_inliers : r.fit.num_inliers) << "/" << p1.size()
-       << " SIFT matches; epipole (" << r.epipole.x() << ", " << r.epipole.y() << "); "
-       << steps.size() << " omega labels [" << r.omega_labels.front() << ", "
-       << r.omega_labels.back() << "] (delta_ref " << r.reference_delta << " px); SGM "
-       << r.sgm_valid << ", LR kept " << r.lr_kept << "/" << r.background_pixels;
+  if (use_prior) {
+    text << "ok: F of the ego-motion prior (SIFT F " << toString(r.fit.status) << ": "
+         << r.fit.reason << "), "
+         << std::count(prior_inliers.begin(), prior_inliers.end(), uint8_t{1}) << "/" << p1.size()
+         << " SIFT matches on its lines; epipole (";
+  } else {
+    text << "ok: " << (use_e ? "E" : "F")
+         << (r.fit.from_prior && !use_e ? " (prior ranked best)" : "") << " from "
+         << (use_e ? r.essential.num_inliers : r.fit.num_inliers) << "/" << p1.size()
+         << " SIFT matches; epipole (";
+  }
+  text << r.epipole.x() << ", " << r.epipole.y() << "); " << steps.size() << " omega labels ["
+       << r.omega_labels.front() << ", " << r.omega_labels.back() << "] (delta_ref "
+       << r.reference_delta << " px); SGM " << r.sgm_valid << ", LR kept " << r.lr_kept << "/"
+       << r.background_pixels;
   r.status = BackgroundStatus::kOk;
   r.status_text = text.str();
   if (!o.run_extrapolation) return r;

@@ -320,8 +320,8 @@ bool eightPoint(const std::vector<Eigen::Vector2d>& p1, const std::vector<Eigen:
 }
 
 EpipolarFit estimateFundamental(const std::vector<cv::Point2f>& p1_in,
-                                const std::vector<cv::Point2f>& p2_in,
-                                const FundamentalOptions& o) {
+                                const std::vector<cv::Point2f>& p2_in, const FundamentalOptions& o,
+                                const Eigen::Matrix3d* prior) {
   checkOptions(o, "estimateFundamental");
   const Matches m = convertMatches(p1_in, p2_in, "estimateFundamental");
   EpipolarFit fit;
@@ -343,22 +343,13 @@ EpipolarFit estimateFundamental(const std::vector<cv::Point2f>& p1_in,
 
   Eigen::Matrix3d best_F = Eigen::Matrix3d::Zero();
   double best_median = std::numeric_limits<double>::infinity();
+  bool best_is_prior = false;
   int needed = o.max_iterations, degenerate_samples = 0;
-  size_t idx[kSampleSize];
-  for (fit.iterations = 0; fit.iterations < needed; ++fit.iterations) {
-    drawSample(rng, n, idx);
-    for (int k = 0; k < kSampleSize; ++k) {
-      h1[k] = m.p1[idx[k]];
-      h2[k] = m.p2[idx[k]];
-    }
-    Eigen::Matrix3d F;
-    if (!eightPoint(h1, h2, &F)) {
-      ++degenerate_samples;
-      continue;
-    }
+  // Ranks hypothesis F; a new best also sets the number of samples still needed.
+  const auto consider = [&](const Eigen::Matrix3d& F) {
     const std::vector<double> err = squaredEpipolarErrors(F, s1, s2);
     const double med = median(err);
-    if (med >= best_median) continue;
+    if (med >= best_median) return false;
     best_median = med;
     best_F = F;
     const double w = static_cast<double>(std::count_if(err.begin(), err.end(),
@@ -372,7 +363,26 @@ EpipolarFit estimateFundamental(const std::vector<cv::Point2f>& p1_in,
       n_needed = std::ceil(std::log(1.0 - o.confidence) / std::log(1.0 - p_good));
     }
     needed = static_cast<int>(std::clamp<double>(n_needed, o.min_iterations, o.max_iterations));
+    return true;
+  };
+  if (prior && prior->allFinite() && prior->norm() > 0) {
+    best_is_prior = consider(*prior / prior->norm());
   }
+  size_t idx[kSampleSize];
+  for (fit.iterations = 0; fit.iterations < needed; ++fit.iterations) {
+    drawSample(rng, n, idx);
+    for (int k = 0; k < kSampleSize; ++k) {
+      h1[k] = m.p1[idx[k]];
+      h2[k] = m.p2[idx[k]];
+    }
+    Eigen::Matrix3d F;
+    if (!eightPoint(h1, h2, &F)) {
+      ++degenerate_samples;
+      continue;
+    }
+    if (consider(F)) best_is_prior = false;
+  }
+  fit.from_prior = best_is_prior;
   if (!std::isfinite(best_median)) {
     std::ostringstream s;
     s << "degenerate: all " << degenerate_samples

@@ -225,20 +225,22 @@ PipelineResult FlowPipeline::process(const FramePair& pair) {
   const auto a =
       prepare(pair.image1, pair.instances1, pair.K, pair.intrinsics_known, &feature_seconds);
   const auto b = prepare(pair.image2, cv::Mat(), pair.K, pair.intrinsics_known, &feature_seconds);
-  return run(*a, *b, feature_seconds);
+  return run(*a, *b, feature_seconds, pair.ego_prior);
 }
 
 std::optional<PipelineResult> FlowPipeline::push(const cv::Mat& image, const cv::Mat& instances,
-                                                 const Eigen::Matrix3d& K, bool intrinsics_known) {
+                                                 const Eigen::Matrix3d& K, bool intrinsics_known,
+                                                 const std::optional<RigidMotion>& ego_prior) {
   double feature_seconds = 0;
   auto frame = prepare(image, instances, K, intrinsics_known, &feature_seconds);
   std::shared_ptr<const Frame> prev = previous_;
   previous_ = frame;
   if (!prev || prev->input_size != frame->input_size) return std::nullopt;
-  return run(*prev, *frame, feature_seconds);
+  return run(*prev, *frame, feature_seconds, ego_prior);
 }
 
-PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_seconds) const {
+PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_seconds,
+                                 const std::optional<RigidMotion>& ego_prior) const {
   const auto t_start = Clock::now();
   const cv::Size size = a.image.size();
   const double s = options_.processing_scale;
@@ -284,10 +286,15 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
 
   // 3. Background.
   t0 = Clock::now();
+  // The prior's F at the processing scale (a.K is scaled); zero without translation.
+  const Eigen::Matrix3d prior_F = ego_prior && a.intrinsics_known
+                                      ? fundamentalFromMotion(a.K, *ego_prior)
+                                      : Eigen::Matrix3d::Zero();
   const BackgroundFlowResult bg =
       estimateBackgroundFlow(a.image, b.image, a.features, b.features, foreground, a.K,
-                             a.intrinsics_known, background_opts);
+                             a.intrinsics_known, background_opts, &prior_F);
   out.seconds.background = since(t0);
+  out.ego_prior = bg.prior_use;
 
   FlowField flow(cv::Mat(size, CV_32FC2, cv::Scalar(0, 0)), cv::Mat::zeros(size, CV_8U));
   cv::Mat source = cv::Mat::zeros(size, CV_8U);

@@ -4,9 +4,47 @@
 // Threading: the subscriber callbacks only convert and hand the frame to a worker thread with a
 // one-slot mailbox. A frame arriving while the worker is busy is dropped and counted (never
 // queued without bound), so the nodelet manager's callback threads are never blocked by the
-// pipeline.
+// pipeline. The tf lookups (below) also run on the worker thread.
+//
+// Published, all with the previous frame's header (the flow lives on its pixels), each only
+// computed while it has a subscriber: flow, flow_color, confidence, objects (see README), and
+//   overlay     sensor_msgs/Image bgr8: the previous image, instances tinted by id with their
+//               status, each part's image-1 epipole and a few epipolar lines (drawOverlay).
+//   markers     visualization_msgs/MarkerArray (DELETEALL first): per part an arrow -- the
+//               camera's direction of travel for the background, the apparent translation of
+//               its points for an object -- and a text (id, status, inliers).
+//   points      sensor_msgs/PointCloud2 (PCL XYZRGB) in the camera frame: the scene
+//               triangulated from the flow and each part's F (geometry/flow_triangulation.h);
+//               background in image colour, objects in their id colour; up to scale (|t| = 1
+//               per frame) unless tf gives the ego translation, then metric. Without
+//               camera_info the assumed intrinsics are used (throttled warning): the cloud's
+//               shape is then only as right as that guess.
+//   ego_motion  geometry_msgs/TransformStamped: the estimated camera motion previous -> current
+//               frame as the pipeline defines it, X_cur = R X_prev + t (what tf2's
+//               lookupTransform(cur_frame, cur_stamp, prev_frame, prev_stamp, fixed_frame)
+//               returns); child_frame_id = the current frame's frame_id; t is a unit vector
+//               (direction only) unless tf gave the translation's length. Not published when the
+//               background has no motion estimate.
+//
+// Private parameters added for the displays and tf (also in launch/semantic_flow.launch):
+//   ~fixed_frame     ""   tf frame that is fixed in the world (odom, map, world). Empty: no tf.
+//                         When set, the camera's motion between the two stamps is looked up as
+//                         lookupTransform(cur.frame_id, cur.stamp, prev.frame_id, prev.stamp,
+//                         fixed_frame) -- the frame_id must be the camera's optical frame (z
+//                         forward, x right, y down) -- and (a) joins the background's RANSAC as
+//                         a prior (FramePair::ego_prior; needs camera_info), (b) makes the cloud
+//                         metric, (c) is compared with the estimate in the diagnostics. No tf for
+//                         those stamps: a throttled warning and the frame runs without it.
+//   ~tf_timeout      0.1  seconds the worker waits for tf to cover both stamps.
+//   ~max_cloud_depth 80   points farther than this are dropped (metres when metric, otherwise
+//                         units of the frame's translation, |t| = 1).
+//   ~cloud_stride    2    the cloud samples every n-th pixel in x and y.
+//   ~marker_size     2.0  arrow length of the markers (same units as the cloud).
+#include <algorithm>
 #include <atomic>
+#include <cmath>
 #include <condition_variable>
+#include <cstdio>
 #include <memory>
 #include <mutex>
 #include <optional>
@@ -16,6 +54,7 @@
 #include <cv_bridge/cv_bridge.h>
 #include <diagnostic_updater/diagnostic_updater.h>
 #include <dynamic_reconfigure/server.h>
+#include <geometry_msgs/TransformStamped.h>
 #include <image_transport/image_transport.h>
 #include <image_transport/subscriber_filter.h>
 #include <message_filters/subscriber.h>
@@ -26,7 +65,13 @@
 #include <ros/ros.h>
 #include <sensor_msgs/CameraInfo.h>
 #include <sensor_msgs/Image.h>
+#include <sensor_msgs/PointCloud2.h>
 #include <sensor_msgs/image_encodings.h>
+#include <tf2/exceptions.h>
+#include <tf2_ros/buffer.h>
+#include <tf2_ros/transform_listener.h>
+#include <visualization_msgs/MarkerArray.h>
+#include <Eigen/Geometry>
 #include <opencv2/imgproc.hpp>
 #include <pluginlib/class_list_macros.hpp>
 
@@ -34,6 +79,8 @@
 #include "semantic_flow/SemanticFlowConfig.h"
 #include "semantic_flow/error.h"
 #include "semantic_flow/eval/flow_visualization.h"
+#include "semantic_flow/geometry/epipolar_lines.h"
+#include "semantic_flow/geometry/flow_triangulation.h"
 #include "semantic_flow/pipeline/flow_pipeline.h"
 #include "semantic_flow/pipeline/pipeline_config.h"
 #include "semantic_flow/ros/message_conversions.h"
@@ -70,7 +117,13 @@ class FlowNodelet : public nodelet::Nodelet {
   void configCb(SemanticFlowConfig& config, uint32_t level);
   void enqueue(const sensor_msgs::ImageConstPtr& image, const sensor_msgs::ImageConstPtr& masks);
   void workerLoop();
-  void publish(const Job& current, const std_msgs::Header& previous, const PipelineResult& r);
+  // The camera's motion previous -> current from tf (X_cur = R X_prev + t), or nothing.
+  std::optional<RigidMotion> lookupEgoMotion(const Job& previous, const Job& current);
+  void publish(const Job& current, const Job& previous, const PipelineResult& r,
+               const std::optional<RigidMotion>& tf_motion);
+  void publishDisplays(const Job& previous, const PipelineResult& r,
+                       const std::optional<RigidMotion>& estimate,
+                       const std::optional<RigidMotion>& tf_motion, const Eigen::Matrix3d& K);
   void diagnose(diagnostic_updater::DiagnosticStatusWrapper& stat);
 
   // Parameters.
@@ -79,6 +132,11 @@ class FlowNodelet : public nodelet::Nodelet {
   bool always_subscribe_ = false;
   int queue_size_ = 5;
   double mask_timeout_ = 1.0;
+  std::string fixed_frame_;
+  double tf_timeout_ = 0.1;
+  double max_cloud_depth_ = 80.0;
+  int cloud_stride_ = 2;
+  double marker_size_ = 2.0;
 
   // ROS plumbing.
   std::unique_ptr<image_transport::ImageTransport> it_;
@@ -88,6 +146,9 @@ class FlowNodelet : public nodelet::Nodelet {
   std::unique_ptr<message_filters::Synchronizer<ExactPolicy>> exact_sync_;
   std::unique_ptr<message_filters::Synchronizer<ApproxPolicy>> approx_sync_;
   ros::Publisher flow_pub_, color_pub_, confidence_pub_, objects_pub_;
+  ros::Publisher overlay_pub_, markers_pub_, points_pub_, ego_pub_;
+  std::unique_ptr<tf2_ros::Buffer> tf_buffer_;
+  std::unique_ptr<tf2_ros::TransformListener> tf_listener_;
   std::unique_ptr<dynamic_reconfigure::Server<SemanticFlowConfig>> reconfigure_;
   std::unique_ptr<diagnostic_updater::Updater> diagnostics_;
   ros::Timer diagnostics_timer_;
@@ -124,7 +185,31 @@ class FlowNodelet : public nodelet::Nodelet {
   long errors_ = 0;
   StageTimings last_timings_;
   std::string last_error_;
+  long tf_found_ = 0, tf_missing_ = 0;
+  // The last frame's ego-motion estimate and its comparison with tf.
+  struct EgoStats {
+    bool estimated = false;
+    Eigen::Vector3d direction = Eigen::Vector3d::Zero();  // unit t of X_cur = R X_prev + t
+    std::string prior_use = "none";
+    bool compared = false;
+    ros::Time stamp;  // the previous frame's stamp of the compared pair
+    double translation_deg = 0, rotation_deg = 0;
+  } ego_;
 };
+
+namespace {
+
+// The summary turns to WARN when the estimate and tf disagree by more than this.
+constexpr double kEgoDisagreementWarnDeg = 10.0;
+// Where an object's arrow starts when it could not be placed in 3D: on the ray through its
+// mask's centroid at this depth (cloud units).
+constexpr double kUnplacedMarkerDepth = 10.0;
+
+double angleDeg(const Eigen::Vector3d& a, const Eigen::Vector3d& b) {
+  return std::acos(std::clamp(a.normalized().dot(b.normalized()), -1.0, 1.0)) * 180.0 / M_PI;
+}
+
+}  // namespace
 
 FlowNodelet::~FlowNodelet() {
   {
@@ -146,6 +231,27 @@ void FlowNodelet::onInit() {
   pnh.param("always_subscribe", always_subscribe_, false);
   pnh.param("queue_size", queue_size_, 5);
   pnh.param("mask_timeout", mask_timeout_, 1.0);
+  pnh.param<std::string>("fixed_frame", fixed_frame_, "");
+  pnh.param("tf_timeout", tf_timeout_, 0.1);
+  pnh.param("max_cloud_depth", max_cloud_depth_, 80.0);
+  pnh.param("cloud_stride", cloud_stride_, 2);
+  pnh.param("marker_size", marker_size_, 2.0);
+  if (tf_timeout_ < 0) {
+    NODELET_WARN("~tf_timeout %g < 0: using 0", tf_timeout_);
+    tf_timeout_ = 0;
+  }
+  if (!(max_cloud_depth_ > 0)) {
+    NODELET_WARN("~max_cloud_depth %g must be > 0: using 80", max_cloud_depth_);
+    max_cloud_depth_ = 80.0;
+  }
+  if (cloud_stride_ < 1) {
+    NODELET_WARN("~cloud_stride %d must be >= 1: using 1", cloud_stride_);
+    cloud_stride_ = 1;
+  }
+  if (!(marker_size_ > 0)) {
+    NODELET_WARN("~marker_size %g must be > 0: using 2", marker_size_);
+    marker_size_ = 2.0;
+  }
   std::string model, descriptor, precision;
   pnh.param<std::string>("model", model, defaultModelPath());
   pnh.param<std::string>("descriptor", descriptor, "network");
@@ -177,6 +283,16 @@ void FlowNodelet::onInit() {
     color_pub_ = nh.advertise<sensor_msgs::Image>("flow_color", 1, connect, connect);
     confidence_pub_ = nh.advertise<sensor_msgs::Image>("confidence", 1, connect, connect);
     objects_pub_ = nh.advertise<ObjectMotionArray>("objects", 1, connect, connect);
+    overlay_pub_ = nh.advertise<sensor_msgs::Image>("overlay", 1, connect, connect);
+    markers_pub_ = nh.advertise<visualization_msgs::MarkerArray>("markers", 1, connect, connect);
+    points_pub_ = nh.advertise<sensor_msgs::PointCloud2>("points", 1, connect, connect);
+    ego_pub_ = nh.advertise<geometry_msgs::TransformStamped>("ego_motion", 1, connect, connect);
+  }
+  if (!fixed_frame_.empty()) {
+    tf_buffer_ = std::make_unique<tf2_ros::Buffer>();
+    tf_listener_ = std::make_unique<tf2_ros::TransformListener>(*tf_buffer_, nh);
+    NODELET_INFO("tf: the camera's motion relative to '%s' is the ego-motion prior",
+                 fixed_frame_.c_str());
   }
   if (approximate_sync_) {
     approx_sync_ = std::make_unique<message_filters::Synchronizer<ApproxPolicy>>(
@@ -205,10 +321,12 @@ void FlowNodelet::onInit() {
 
 void FlowNodelet::connectCb() {
   std::lock_guard<std::mutex> lock(connect_mutex_);
-  const bool wanted = always_subscribe_ || flow_pub_.getNumSubscribers() > 0 ||
-                      color_pub_.getNumSubscribers() > 0 ||
-                      confidence_pub_.getNumSubscribers() > 0 ||
-                      objects_pub_.getNumSubscribers() > 0;
+  const bool wanted =
+      always_subscribe_ || flow_pub_.getNumSubscribers() > 0 ||
+      color_pub_.getNumSubscribers() > 0 || confidence_pub_.getNumSubscribers() > 0 ||
+      objects_pub_.getNumSubscribers() > 0 || overlay_pub_.getNumSubscribers() > 0 ||
+      markers_pub_.getNumSubscribers() > 0 || points_pub_.getNumSubscribers() > 0 ||
+      ego_pub_.getNumSubscribers() > 0;
   if (wanted && !subscribed_) subscribe();
   if (!wanted && subscribed_) unsubscribe();
 }
@@ -381,7 +499,8 @@ void FlowNodelet::configCb(SemanticFlowConfig& c, uint32_t) {
 }
 
 void FlowNodelet::workerLoop() {
-  std_msgs::Header previous;
+  // The last frame the pipeline took: the first frame of the next pair.
+  std::optional<Job> previous;
   for (;;) {
     Job job;
     std::optional<PipelineOptions> new_options;
@@ -399,15 +518,25 @@ void FlowNodelet::workerLoop() {
     }
     try {
       if (new_options) pipeline_->setOptions(*new_options);
-      if (job.reset) pipeline_->reset();
-      const auto result = pipeline_->push(job.image, job.instances, job.K, job.intrinsics_known);
-      if (result) {
-        publish(job, previous, *result);
+      if (job.reset) {
+        pipeline_->reset();
+        previous.reset();
+        // Time went back (a looping bag): tf's history is from the future now.
+        if (tf_buffer_) tf_buffer_->clear();
+      }
+      std::optional<RigidMotion> tf_motion;
+      if (previous && previous->image.size() == job.image.size()) {
+        tf_motion = lookupEgoMotion(*previous, job);
+      }
+      const auto result =
+          pipeline_->push(job.image, job.instances, job.K, job.intrinsics_known, tf_motion);
+      if (result && previous) {
+        publish(job, *previous, *result, tf_motion);
         std::lock_guard<std::mutex> s(stats_mutex_);
         ++frames_processed_;
         last_timings_ = result->seconds;
       }
-      previous = job.header;
+      previous = std::move(job);
     } catch (const std::exception& e) {
       NODELET_WARN_THROTTLE(5, "frame %.3f not processed: %s", job.header.stamp.toSec(), e.what());
       std::lock_guard<std::mutex> s(stats_mutex_);
@@ -419,9 +548,45 @@ void FlowNodelet::workerLoop() {
   }
 }
 
-void FlowNodelet::publish(const Job& current, const std_msgs::Header& previous,
-                          const PipelineResult& r) {
+std::optional<RigidMotion> FlowNodelet::lookupEgoMotion(const Job& previous, const Job& current) {
+  if (!tf_buffer_) return std::nullopt;
+  const std_msgs::Header &a = previous.header, &b = current.header;
+  if (a.frame_id.empty() || b.frame_id.empty()) {
+    NODELET_WARN_THROTTLE(10, "~fixed_frame is set but the images have no frame_id: no tf prior");
+    std::lock_guard<std::mutex> s(stats_mutex_);
+    ++tf_missing_;
+    return std::nullopt;
+  }
+  try {
+    // Maps points of the camera at the previous stamp into the camera at the current one:
+    // X_cur = R X_prev + t, the pipeline's convention.
+    const geometry_msgs::TransformStamped T = tf_buffer_->lookupTransform(
+        b.frame_id, b.stamp, a.frame_id, a.stamp, fixed_frame_, ros::Duration(tf_timeout_));
+    if (!current.intrinsics_known) {
+      NODELET_WARN_THROTTLE(10,
+                            "tf gives the ego motion but there is no camera_info: the prior is "
+                            "not used for the background geometry (it needs the intrinsics); it "
+                            "still scales the cloud and is compared in the diagnostics");
+    }
+    std::lock_guard<std::mutex> s(stats_mutex_);
+    ++tf_found_;
+    return transformToMotion(T.transform);
+  } catch (const tf2::TransformException& e) {
+    NODELET_WARN_THROTTLE(5,
+                          "no tf for the camera's motion %s@%.3f -> %s@%.3f via '%s' (%s): this "
+                          "frame runs without the ego-motion prior",
+                          a.frame_id.c_str(), a.stamp.toSec(), b.frame_id.c_str(), b.stamp.toSec(),
+                          fixed_frame_.c_str(), e.what());
+    std::lock_guard<std::mutex> s(stats_mutex_);
+    ++tf_missing_;
+    return std::nullopt;
+  }
+}
+
+void FlowNodelet::publish(const Job& current, const Job& previous_job, const PipelineResult& r,
+                          const std::optional<RigidMotion>& tf_motion) {
   // Flow lives on the previous frame's pixels (KITTI convention): its header is that frame's.
+  const std_msgs::Header& previous = previous_job.header;
   if (flow_pub_.getNumSubscribers() > 0) flow_pub_.publish(flowToMessage(r.flow, previous));
   if (color_pub_.getNumSubscribers() > 0) {
     color_pub_.publish(
@@ -436,6 +601,136 @@ void FlowNodelet::publish(const Job& current, const std_msgs::Header& previous,
   if (objects_pub_.getNumSubscribers() > 0) {
     objects_pub_.publish(objectsToMessage(r.objects, previous, current.header.stamp));
   }
+
+  // The background's motion (its F decomposed, cheirality from the flow): the ego motion.
+  const Eigen::Matrix3d K =
+      previous_job.intrinsics_known ? previous_job.K : assumedIntrinsics(previous_job.image.size());
+  std::optional<RigidMotion> estimate;
+  const ObjectReport& bg = r.objects.front();
+  if (bg.status == "ok") {
+    const cv::Mat region =
+        previous_job.instances.empty() ? cv::Mat() : cv::Mat(previous_job.instances == 0);
+    const MotionFromFlow m = motionFromFundamental(bg.F, K, r.flow, region);
+    if (m.ok) estimate = m.motion;
+  }
+  {
+    std::lock_guard<std::mutex> s(stats_mutex_);
+    ego_.estimated = estimate.has_value();
+    ego_.direction = estimate ? estimate->t : Eigen::Vector3d::Zero();
+    ego_.prior_use = toString(r.ego_prior);
+    // A translation below a millimetre has no direction to compare.
+    ego_.compared = estimate && tf_motion && tf_motion->t.norm() > 1e-3;
+    if (ego_.compared) {
+      ego_.stamp = previous.stamp;
+      ego_.translation_deg = angleDeg(estimate->t, tf_motion->t);
+      ego_.rotation_deg =
+          Eigen::AngleAxisd(estimate->R.transpose() * tf_motion->R).angle() * 180.0 / M_PI;
+    }
+  }
+  if (estimate && ego_pub_.getNumSubscribers() > 0) {
+    geometry_msgs::TransformStamped msg;
+    msg.header = previous;
+    msg.child_frame_id = current.header.frame_id;
+    RigidMotion scaled = *estimate;
+    if (tf_motion && tf_motion->t.norm() > 1e-3) scaled.t *= tf_motion->t.norm();
+    msg.transform = motionToTransform(scaled);
+    ego_pub_.publish(msg);
+  }
+  publishDisplays(previous_job, r, estimate, tf_motion, K);
+}
+
+void FlowNodelet::publishDisplays(const Job& previous_job, const PipelineResult& r,
+                                  const std::optional<RigidMotion>& estimate,
+                                  const std::optional<RigidMotion>& tf_motion,
+                                  const Eigen::Matrix3d& K) {
+  const std_msgs::Header& header = previous_job.header;
+  if (overlay_pub_.getNumSubscribers() > 0) {
+    overlay_pub_.publish(
+        cv_bridge::CvImage(header, sensor_msgs::image_encodings::BGR8,
+                           drawOverlay(previous_job.image, previous_job.instances, r.objects))
+            .toImageMsg());
+  }
+  const bool want_points = points_pub_.getNumSubscribers() > 0;
+  const bool want_markers = markers_pub_.getNumSubscribers() > 0;
+  if (!want_points && !want_markers) return;
+  if (!previous_job.intrinsics_known) {
+    NODELET_WARN_THROTTLE(10,
+                          "no camera_info: the point cloud and markers use the assumed "
+                          "intrinsics (f = 0.58 width, centred), so their shape is a guess");
+  }
+  // The parts with their own geometry: the background and the objects whose F is "ok".
+  std::vector<RigidPartGeometry> parts;
+  for (const ObjectReport& o : r.objects) {
+    if (o.status != "ok") continue;
+    RigidPartGeometry g;
+    g.instance_id = o.instance_id;
+    g.F = o.F;
+    if (o.instance_id == 0 && tf_motion && tf_motion->t.norm() > 1e-3) {
+      g.translation_norm = tf_motion->t.norm();
+    }
+    parts.push_back(g);
+  }
+  TriangulationOptions to;
+  to.stride = cloud_stride_;
+  to.max_depth = max_cloud_depth_;
+  const SceneTriangulation scene = triangulateScene(r.flow, previous_job.instances, parts, K, to);
+  if (want_points) points_pub_.publish(cloudToMessage(scene, previous_job.image, header));
+  if (!want_markers) return;
+
+  std::vector<PartMarker> markers;
+  for (const ObjectReport& o : r.objects) {
+    PartMarker m;
+    m.instance_id = o.instance_id;
+    m.status = o.status;
+    m.inliers = o.inliers;
+    const PartTriangulation* part = nullptr;
+    for (const PartTriangulation& p : scene.parts)
+      if (p.instance_id == o.instance_id) part = &p;
+    if (o.instance_id == 0) {
+      // The camera at the origin, heading where it goes: its centre at the current frame is
+      // c = -R^T t in the previous camera's frame.
+      if (estimate) {
+        m.has_direction = true;
+        m.direction = -(estimate->R.transpose() * estimate->t);
+      }
+      std::lock_guard<std::mutex> s(stats_mutex_);
+      if (ego_.compared) {
+        char note[64];
+        std::snprintf(note, sizeof note, "(tf: %.1f deg)", ego_.translation_deg);
+        m.note = note;
+      }
+    } else {
+      if (part && part->has_motion) {
+        m.has_direction = true;
+        m.direction = part->motion.t;
+      }
+      // The arrow starts at the object's median point, or on the ray through its centroid.
+      std::vector<float> xs, ys, zs;
+      for (const ScenePoint& p : scene.points) {
+        if (p.instance_id != o.instance_id) continue;
+        xs.push_back(p.X.x());
+        ys.push_back(p.X.y());
+        zs.push_back(p.X.z());
+      }
+      if (!zs.empty()) {
+        const auto med = [](std::vector<float>& v) {
+          std::nth_element(v.begin(), v.begin() + v.size() / 2, v.end());
+          return static_cast<double>(v[v.size() / 2]);
+        };
+        m.anchor = Eigen::Vector3d(med(xs), med(ys), med(zs));
+      } else if (!previous_job.instances.empty()) {
+        const cv::Moments mo = cv::moments(previous_job.instances == o.instance_id, true);
+        if (mo.m00 > 0) {
+          const Eigen::Vector3d ray =
+              K.inverse() * Eigen::Vector3d(mo.m10 / mo.m00, mo.m01 / mo.m00, 1.0);
+          m.anchor = kUnplacedMarkerDepth * ray;
+        }
+        m.note = "(not placed)";
+      }
+    }
+    markers.push_back(m);
+  }
+  markers_pub_.publish(markersToMessage(markers, header, marker_size_));
 }
 
 void FlowNodelet::diagnose(diagnostic_updater::DiagnosticStatusWrapper& stat) {
@@ -460,6 +755,28 @@ void FlowNodelet::diagnose(diagnostic_updater::DiagnosticStatusWrapper& stat) {
   stat.add("seconds objects", last_timings_.objects);
   stat.add("seconds interpolation", last_timings_.interpolation);
   stat.add("seconds total", last_timings_.total);
+  stat.add("tf fixed frame", fixed_frame_.empty() ? std::string("(off)") : fixed_frame_);
+  if (!fixed_frame_.empty()) {
+    stat.add("tf ego motions found", tf_found_);
+    stat.add("tf ego motions missing", tf_missing_);
+  }
+  stat.add("ego prior use", ego_.prior_use);
+  if (ego_.estimated) {
+    stat.addf("ego translation direction", "%.4f %.4f %.4f", ego_.direction.x(), ego_.direction.y(),
+              ego_.direction.z());
+  } else {
+    stat.add("ego translation direction", "(no estimate)");
+  }
+  if (ego_.compared) {
+    stat.addf("ego vs tf stamp", "%.6f", ego_.stamp.toSec());
+    stat.addf("ego translation vs tf (deg)", "%.3f", ego_.translation_deg);
+    stat.addf("ego rotation vs tf (deg)", "%.3f", ego_.rotation_deg);
+    if (errors_ == 0 && ego_.translation_deg > kEgoDisagreementWarnDeg) {
+      stat.mergeSummaryf(diagnostic_msgs::DiagnosticStatus::WARN,
+                         "ego-motion direction disagrees with tf by %.1f deg",
+                         ego_.translation_deg);
+    }
+  }
 }
 
 }  // namespace semantic_flow

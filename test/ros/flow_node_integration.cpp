@@ -1,18 +1,30 @@
 // rostest: drives semantic_flow_node with a synthetic sequence from the project's generator and
-// checks what it publishes -- flow accuracy against the exact ground truth, each object's F --
-// and that bad input (wrong mask size, unsupported encoding, missing masks, time going back, a
-// black frame, two identical frames) gives warnings, not a crash, and correct flow afterwards.
+// checks what it publishes -- flow accuracy against the exact ground truth, each object's F, the
+// overlay, markers, point cloud (depths against the ground truth) and ego motion -- and that bad
+// input (wrong mask size, unsupported encoding, missing masks, time going back, a black frame,
+// two identical frames) gives warnings, not a crash, and correct flow afterwards. Last, with the
+// generator's camera poses on tf, the ego-motion prior is used, the cloud becomes metric and
+// the diagnostics report a small disagreement between the estimate and tf.
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <condition_variable>
+#include <map>
 #include <mutex>
 #include <optional>
 
 #include <cv_bridge/cv_bridge.h>
+#include <diagnostic_msgs/DiagnosticArray.h>
+#include <geometry_msgs/TransformStamped.h>
 #include <ros/ros.h>
 #include <sensor_msgs/CameraInfo.h>
 #include <sensor_msgs/Image.h>
+#include <sensor_msgs/PointCloud2.h>
 #include <sensor_msgs/image_encodings.h>
+#include <sensor_msgs/point_cloud2_iterator.h>
+#include <tf2_ros/transform_broadcaster.h>
+#include <visualization_msgs/MarkerArray.h>
+#include <Eigen/Geometry>
 
 #include "semantic_flow/ObjectMotionArray.h"
 #include "semantic_flow/eval/flow_metrics.h"
@@ -33,6 +45,28 @@ class NodeHarness {
     info_pub_ = nh_.advertise<sensor_msgs::CameraInfo>("camera_info", 10, true);
     flow_sub_ = nh_.subscribe("flow", 10, &NodeHarness::flowCb, this);
     objects_sub_ = nh_.subscribe("objects", 10, &NodeHarness::objectsCb, this);
+    overlay_sub_ = nh_.subscribe("overlay", 10, &NodeHarness::overlayCb, this);
+    markers_sub_ = nh_.subscribe("markers", 10, &NodeHarness::markersCb, this);
+    points_sub_ = nh_.subscribe("points", 10, &NodeHarness::pointsCb, this);
+    ego_sub_ = nh_.subscribe("ego_motion", 10, &NodeHarness::egoCb, this);
+    diagnostics_sub_ = nh_.subscribe("/diagnostics", 10, &NodeHarness::diagnosticsCb, this);
+  }
+
+  // The camera's pose (camera-to-world) at `stamp` on tf: world -> camera.
+  void publishPose(const sf::RigidMotion& camera_to_world, const ros::Time& stamp) {
+    geometry_msgs::TransformStamped t;
+    t.header.stamp = stamp;
+    t.header.frame_id = "world";
+    t.child_frame_id = "camera";
+    const Eigen::Quaterniond q(camera_to_world.R);
+    t.transform.rotation.w = q.w();
+    t.transform.rotation.x = q.x();
+    t.transform.rotation.y = q.y();
+    t.transform.rotation.z = q.z();
+    t.transform.translation.x = camera_to_world.t.x();
+    t.transform.translation.y = camera_to_world.t.y();
+    t.transform.translation.z = camera_to_world.t.z();
+    tf_.sendTransform(t);
   }
 
   // Waits until the node has subscribed to our inputs (lazy subscription).
@@ -83,6 +117,42 @@ class NodeHarness {
     std::lock_guard<std::mutex> lock(mutex_);
     return flows_;
   }
+  // The newest message of a display topic with header stamp `stamp`, or nothing.
+  template <class M>
+  std::optional<M> waitFor(const std::map<double, M>& store, const ros::Time& stamp,
+                           double seconds) {
+    std::unique_lock<std::mutex> lock(mutex_);
+    const bool ok = cv_.wait_for(lock, std::chrono::duration<double>(seconds),
+                                 [&] { return store.count(stamp.toSec()) > 0; });
+    if (!ok) return std::nullopt;
+    return store.at(stamp.toSec());
+  }
+  std::optional<sensor_msgs::Image> overlayAt(const ros::Time& t, double s) {
+    return waitFor(overlays_, t, s);
+  }
+  std::optional<visualization_msgs::MarkerArray> markersAt(const ros::Time& t, double s) {
+    return waitFor(markers_, t, s);
+  }
+  std::optional<sensor_msgs::PointCloud2> pointsAt(const ros::Time& t, double s) {
+    return waitFor(points_, t, s);
+  }
+  std::optional<geometry_msgs::TransformStamped> egoAt(const ros::Time& t, double s) {
+    return waitFor(egos_, t, s);
+  }
+  // The node's diagnostics values once they describe the pair starting at `stamp` (the key
+  // "ego vs tf stamp"), or nothing.
+  std::optional<std::map<std::string, std::string>> egoDiagnosticsFor(const ros::Time& stamp,
+                                                                      double seconds) {
+    char want[32];
+    std::snprintf(want, sizeof want, "%.6f", stamp.toSec());
+    std::unique_lock<std::mutex> lock(mutex_);
+    const bool ok = cv_.wait_for(lock, std::chrono::duration<double>(seconds), [&] {
+      const auto it = diagnostics_.find("ego vs tf stamp");
+      return it != diagnostics_.end() && it->second == want;
+    });
+    if (!ok) return std::nullopt;
+    return diagnostics_;
+  }
 
  private:
   void flowCb(const sensor_msgs::ImageConstPtr& m) {
@@ -96,10 +166,42 @@ class NodeHarness {
     last_objects_ = *m;
     cv_.notify_all();
   }
+  template <class M>
+  void store(std::map<double, M>& into, const M& m, const ros::Time& stamp) {
+    std::lock_guard<std::mutex> lock(mutex_);
+    into[stamp.toSec()] = m;
+    cv_.notify_all();
+  }
+  void overlayCb(const sensor_msgs::ImageConstPtr& m) { store(overlays_, *m, m->header.stamp); }
+  void pointsCb(const sensor_msgs::PointCloud2ConstPtr& m) { store(points_, *m, m->header.stamp); }
+  void egoCb(const geometry_msgs::TransformStampedConstPtr& m) {
+    store(egos_, *m, m->header.stamp);
+  }
+  void markersCb(const visualization_msgs::MarkerArrayConstPtr& m) {
+    if (m->markers.empty()) return;
+    store(markers_, *m, m->markers.front().header.stamp);
+  }
+  void diagnosticsCb(const diagnostic_msgs::DiagnosticArrayConstPtr& m) {
+    std::lock_guard<std::mutex> lock(mutex_);
+    for (const auto& status : m->status) {
+      if (status.name.find("processing") == std::string::npos) continue;
+      diagnostics_.clear();
+      for (const auto& kv : status.values) diagnostics_[kv.key] = kv.value;
+      diagnostics_["summary"] = status.message;
+    }
+    cv_.notify_all();
+  }
 
   ros::NodeHandle nh_;
   ros::Publisher image_pub_, masks_pub_, info_pub_;
   ros::Subscriber flow_sub_, objects_sub_;
+  ros::Subscriber overlay_sub_, markers_sub_, points_sub_, ego_sub_, diagnostics_sub_;
+  tf2_ros::TransformBroadcaster tf_;
+  std::map<double, sensor_msgs::Image> overlays_;
+  std::map<double, visualization_msgs::MarkerArray> markers_;
+  std::map<double, sensor_msgs::PointCloud2> points_;
+  std::map<double, geometry_msgs::TransformStamped> egos_;
+  std::map<std::string, std::string> diagnostics_;
   std::mutex mutex_;
   std::condition_variable cv_;
   std::optional<sensor_msgs::Image> last_flow_;
@@ -139,6 +241,80 @@ double expectedFl(const sf::SyntheticPair& gt) {
 
 double zeroFl(const sf::SyntheticPair& gt) {
   return flAll(gt, sf::FlowField::dense(cv::Mat(gt.image1.size(), CV_32FC2, cv::Scalar(0, 0))));
+}
+
+double angleDeg(const Eigen::Vector3d& a, const Eigen::Vector3d& b) {
+  return std::acos(std::clamp(a.normalized().dot(b.normalized()), -1.0, 1.0)) * 180.0 / M_PI;
+}
+
+struct CloudScore {
+  int points = 0;
+  int in_image = 0;
+  double median_relative_error = 1e9;  // |z - expected| / expected at the points' pixels
+};
+// The cloud's depths against the ground truth divided by `scale` (|t| of the ego motion when
+// the cloud is up to scale, 1 when metric): each point is projected back into frame 1.
+CloudScore scoreCloud(const sensor_msgs::PointCloud2& msg, const sf::SyntheticPair& gt,
+                      double scale) {
+  CloudScore s;
+  std::vector<double> err;
+  sensor_msgs::PointCloud2ConstIterator<float> x(msg, "x"), y(msg, "y"), z(msg, "z");
+  for (; x != x.end(); ++x, ++y, ++z) {
+    ++s.points;
+    if (!(*z > 0)) continue;
+    const Eigen::Vector3d p = gt.K * Eigen::Vector3d(*x, *y, *z);
+    const int u = static_cast<int>(std::lround(p.x() / p.z()));
+    const int v = static_cast<int>(std::lround(p.y() / p.z()));
+    if (u < 0 || v < 0 || u >= gt.depth1.cols || v >= gt.depth1.rows) continue;
+    const double d = gt.depth1.at<float>(v, u) / scale;
+    if (!(d > 0)) continue;  // the sky
+    ++s.in_image;
+    err.push_back(std::abs(*z - d) / d);
+  }
+  if (!err.empty()) {
+    std::nth_element(err.begin(), err.begin() + err.size() / 2, err.end());
+    s.median_relative_error = err[err.size() / 2];
+  }
+  return s;
+}
+
+// The overlay has the image's size and tints the instances.
+void checkOverlay(const sensor_msgs::Image& msg, const sf::SyntheticPair& gt) {
+  EXPECT_EQ(msg.encoding, enc::BGR8);
+  ASSERT_EQ(static_cast<int>(msg.width), gt.image1.cols);
+  ASSERT_EQ(static_cast<int>(msg.height), gt.image1.rows);
+  EXPECT_EQ(msg.header.frame_id, "camera");
+  const cv::Mat overlay = cv_bridge::toCvCopy(msg, enc::BGR8)->image;
+  const cv::Mat objects = gt.instance != 0;
+  if (cv::countNonZero(objects) > 100) {
+    cv::Mat diff;
+    cv::absdiff(overlay, gt.image1, diff);
+    EXPECT_GT(cv::mean(diff, objects)[0] + cv::mean(diff, objects)[1] + cv::mean(diff, objects)[2],
+              10.0)
+        << "the instances are not tinted";
+  }
+}
+
+// A DELETEALL first, then a text per object of `objects` (id 2 * instance + 1) and an arrow
+// for the background when it has an estimate.
+void checkMarkers(const visualization_msgs::MarkerArray& msg,
+                  const sf::ObjectMotionArray& objects) {
+  ASSERT_FALSE(msg.markers.empty());
+  EXPECT_EQ(msg.markers.front().action, visualization_msgs::Marker::DELETEALL);
+  std::map<int, const visualization_msgs::Marker*> by_id;
+  for (size_t i = 1; i < msg.markers.size(); ++i) {
+    by_id[msg.markers[i].id] = &msg.markers[i];
+    EXPECT_EQ(msg.markers[i].header.frame_id, "camera");
+  }
+  for (const auto& o : objects.objects) {
+    const auto it = by_id.find(2 * o.instance_id + 1);
+    ASSERT_NE(it, by_id.end()) << "no text marker for object " << o.instance_id;
+    EXPECT_EQ(it->second->type, visualization_msgs::Marker::TEXT_VIEW_FACING);
+  }
+  if (objects.objects.front().status == sf::ObjectMotion::STATUS_OK) {
+    ASSERT_TRUE(by_id.count(0)) << "no arrow for the ego motion";
+    EXPECT_EQ(by_id[0]->type, visualization_msgs::Marker::ARROW);
+  }
 }
 
 struct Fixture : public ::testing::Test {
@@ -217,6 +393,37 @@ TEST_F(Fixture, FlowAndObjectsOnASyntheticDrive) {
         EXPECT_LT(sum / n, 2.0) << "object " << o.instance_id;
       }
     }
+    // The displays, all on the previous frame's header.
+    const auto overlay = harness->overlayAt(stamp(i - 1), 10.0);
+    ASSERT_TRUE(overlay) << "no overlay";
+    checkOverlay(*overlay, gt);
+    const auto markers = harness->markersAt(stamp(i - 1), 10.0);
+    ASSERT_TRUE(markers) << "no markers";
+    checkMarkers(*markers, *objects);
+    // No tf yet: the cloud is up to scale, |t| = 1 per frame.
+    const auto points = harness->pointsAt(stamp(i - 1), 10.0);
+    ASSERT_TRUE(points) << "no point cloud";
+    EXPECT_EQ(points->header.frame_id, "camera");
+    const CloudScore cloud = scoreCloud(*points, gt, gt.ego.t.norm());
+    ROS_INFO(
+        "pair %d: cloud %d points (%d on ground truth), median depth error %.1f %% (up to "
+        "scale, |t| = 1)",
+        i - 1, cloud.points, cloud.in_image, 100 * cloud.median_relative_error);
+    EXPECT_GT(cloud.points, gt.image1.size().area() / 40);  // stride 2: a quarter at most
+    EXPECT_GT(cloud.in_image, cloud.points * 3 / 4);
+    // Measured 20-40 %: this small frame's flow (Fl 30-40 %) and F (translation direction 5-16
+    // deg off, which skews every depth) limit it; a wrong axis or frame gives >= 100 %.
+    EXPECT_LT(cloud.median_relative_error, 0.5);
+    const auto ego = harness->egoAt(stamp(i - 1), 10.0);
+    ASSERT_TRUE(ego) << "no ego motion";
+    const Eigen::Vector3d t(ego->transform.translation.x, ego->transform.translation.y,
+                            ego->transform.translation.z);
+    EXPECT_NEAR(t.norm(), 1.0, 1e-6);  // direction only without tf
+    ROS_INFO("pair %d: ego translation direction %.2f deg from the ground truth", i - 1,
+             angleDeg(t, gt.ego.t));
+    // The F of a 414x125 frame (f = 240 px) fixes the epipole to tens of pixels (measured 5-16
+    // deg); a sign or convention error would be 90-180 deg.
+    EXPECT_LT(angleDeg(t, gt.ego.t), 25.0);
   }
 }
 
@@ -225,6 +432,9 @@ TEST_F(Fixture, BadInputGivesWarningsAndTheNodeRecovers) {
   // A mask of another size: ignored (whole image background), flow still published.
   cv::Mat small_mask = cv::Mat::zeros(f3.image.rows / 2, f3.image.cols / 2, CV_16U);
   harness->publish(f3.image, enc::BGR8, &small_mask, stamp(3));
+  // The node's subscriber queues hold one message (the newest wins): on a loaded machine a
+  // frame published right behind another can replace it before the callback ran.
+  ros::WallDuration(0.3).sleep();
   harness->publish(f4.image, enc::BGR8, &f4.instance, stamp(4));
   ASSERT_TRUE(harness->waitFlow(stamp(3), kWait)) << "no flow after a wrong-size mask";
   // An unsupported encoding: dropped with a warning, nothing published for it.
@@ -257,6 +467,54 @@ TEST_F(Fixture, BadInputGivesWarningsAndTheNodeRecovers) {
   ASSERT_TRUE(again) << "no flow after time went back";
   const sf::SyntheticPair gt = drive->pair(0);
   EXPECT_NEAR(flAll(gt, *again), expectedFl(gt), 0.5);
+}
+
+// Runs last: from here on tf knows the camera (the earlier tests check the node without it).
+// tf's world is in units of half a metre (positions doubled), so a cloud made metric by tf is
+// twice the ground truth's depth: that tells tf's scale apart from the drive's |t| ~ 1 m.
+constexpr double kWorldScale = 2.0;
+
+TEST_F(Fixture, TfPriorMakesTheCloudMetricAndTheDiagnosticsCompare) {
+  const auto scaled = [](sf::RigidMotion pose) {
+    pose.t *= kWorldScale;
+    return pose;
+  };
+  // The node's last frame is frame 1 at stamp(1) (the end of the previous test).
+  const sf::SyntheticFrame f1 = drive->frame(1), f2 = drive->frame(2);
+  harness->publishPose(scaled(f1.camera_to_world), stamp(1));
+  harness->publishPose(scaled(f2.camera_to_world), stamp(2));
+  ros::WallDuration(0.5).sleep();
+  harness->publish(f2.image, enc::BGR8, &f2.instance, stamp(2));
+  ASSERT_TRUE(harness->waitFlow(stamp(1), kWait)) << "no flow with tf";
+  const sf::SyntheticPair gt = drive->pair(1);
+  const auto diag = harness->egoDiagnosticsFor(stamp(1), 15.0);
+  ASSERT_TRUE(diag) << "the diagnostics never compared the ego motion with tf";
+  const double translation_deg = std::stod(diag->at("ego translation vs tf (deg)"));
+  const double rotation_deg = std::stod(diag->at("ego rotation vs tf (deg)"));
+  ROS_INFO(
+      "with tf: estimate vs tf %.3f deg (translation direction), %.3f deg (rotation); prior "
+      "%s; |t| = %.3f m",
+      translation_deg, rotation_deg, diag->at("ego prior use").c_str(), gt.ego.t.norm());
+  // The prior ranks best and is refined on this small frame's SIFT inliers, which moves the
+  // epipole by ~10-15 px at f = 240 px (measured 3.2 deg, rotation 0.26 deg); a frame or
+  // convention error (inverse transform, wrong axes) gives tens of degrees or more.
+  EXPECT_LT(translation_deg, 6.0);
+  EXPECT_LT(rotation_deg, 1.0);
+  EXPECT_NE(diag->at("ego prior use"), "none") << "the prior did not reach the background stage";
+  EXPECT_EQ(diag->at("tf ego motions found"), "1");
+  // Metric now: the cloud against the ground truth itself, the ego motion with tf's length.
+  const auto points = harness->pointsAt(stamp(1), 10.0);
+  ASSERT_TRUE(points);
+  const CloudScore cloud = scoreCloud(*points, gt, 1.0 / kWorldScale);
+  ROS_INFO("with tf: cloud %d points, median depth error %.1f %% (metric, tf's units)",
+           cloud.points, 100 * cloud.median_relative_error);
+  EXPECT_LT(cloud.median_relative_error, 0.3);  // measured 11.8 %
+  const auto ego = harness->egoAt(stamp(1), 10.0);
+  ASSERT_TRUE(ego);
+  const Eigen::Vector3d t(ego->transform.translation.x, ego->transform.translation.y,
+                          ego->transform.translation.z);
+  EXPECT_NEAR(t.norm(), kWorldScale * gt.ego.t.norm(), 1e-6);  // tf's length
+  EXPECT_LT(angleDeg(t, gt.ego.t), 6.0);
 }
 
 int main(int argc, char** argv) {

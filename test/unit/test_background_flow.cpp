@@ -294,6 +294,45 @@ TEST(BackgroundFlow, PureRotationIsDegenerateAndUsesTheHomography) {
   EXPECT_TRUE(cv::countNonZero(r.omega_dense == r.omega_dense) == 0);  // no omega: all NaN
 }
 
+TEST(BackgroundFlow, AnEgoMotionPriorJoinsTheRansacAndStandsInWhenSiftFails) {
+  const Street s(forwardDrive());
+  const cv::Mat all(s.size, CV_8U, cv::Scalar(255));
+  // The F of the true motion (t at another scale: only its direction matters).
+  const Eigen::Matrix3d prior =
+      sf::fundamentalFromMotion(s.K, sf::RigidMotion(s.motion.R, 2.5 * s.motion.t));
+  sf::BackgroundFlowOptions o;
+  o.run_slanted_planes = false;  // the SGM and extrapolation steps tell enough
+  const sf::BackgroundFlowResult plain = sf::estimateBackgroundFlow(
+      s.image(false), s.image(true), s.features(false), s.features(true), cv::Mat(), s.K, true, o);
+  ASSERT_EQ(plain.status, sf::BackgroundStatus::kOk) << plain.status_text;
+  EXPECT_EQ(plain.prior_use, sf::EgoPriorUse::kNone);
+  const sf::BackgroundFlowResult ranked =
+      sf::estimateBackgroundFlow(s.image(false), s.image(true), s.features(false), s.features(true),
+                                 cv::Mat(), s.K, true, o, &prior);
+  ASSERT_EQ(ranked.status, sf::BackgroundStatus::kOk) << ranked.status_text;
+  EXPECT_NE(ranked.prior_use, sf::EgoPriorUse::kNone);
+  EXPECT_NE(ranked.prior_use, sf::EgoPriorUse::kFallback);
+  // SIFT's F fails (more matches demanded than there are): the prior's F is used as it is.
+  o.fundamental.min_matches = 100000;
+  const sf::BackgroundFlowResult fallback =
+      sf::estimateBackgroundFlow(s.image(false), s.image(true), s.features(false), s.features(true),
+                                 cv::Mat(), s.K, true, o, &prior);
+  ASSERT_EQ(fallback.status, sf::BackgroundStatus::kOk) << fallback.status_text;
+  EXPECT_EQ(fallback.prior_use, sf::EgoPriorUse::kFallback);
+  EXPECT_NE(fallback.status_text.find("prior"), std::string::npos);
+  EXPECT_EQ(fallback.fit.status, sf::FitStatus::TooFewMatches);
+  EXPECT_LT(std::min((fallback.F_used - prior / prior.norm()).norm(),
+                     (fallback.F_used + prior / prior.norm()).norm()),
+            1e-12);
+  const Score sgm = score(s, fallback.flow_sgm, all, true);
+  EXPECT_LT(sgm.fl, 2.0) << fallback.status_text;
+  EXPECT_GT(sgm.density, 60.0) << fallback.status_text;
+  // Without a prior the same options fail.
+  const sf::BackgroundFlowResult none = sf::estimateBackgroundFlow(
+      s.image(false), s.image(true), s.features(false), s.features(true), cv::Mat(), s.K, true, o);
+  EXPECT_EQ(none.status, sf::BackgroundStatus::kFailed) << none.status_text;
+}
+
 TEST(BackgroundFlow, BadInputsThrow) {
   const Street s(forwardDrive());
   const sf::FeatureMap f = s.features(false);

@@ -231,5 +231,34 @@ TEST(FundamentalEstimation, EightPointOnExactAndDegenerateSets) {
                Error);
 }
 
+TEST(FundamentalEstimation, APriorIsOneMoreHypothesisRankedLikeTheSamples) {
+  const Eigen::Matrix3d K = kittiK();
+  const TwoViews noisy = makeViews(K, kR, kT, 400, 0.3, 0.4, 5);
+  FundamentalOptions options;
+  options.inlier_threshold_px = 2.0;
+  const EpipolarFit plain = estimateFundamental(noisy.p1, noisy.p2, options);
+  ASSERT_TRUE(plain.ok()) << plain.reason;
+  EXPECT_FALSE(plain.from_prior);
+  // The true motion (any scale of t) ranks best, is refined like any winner, and is as good.
+  const Eigen::Matrix3d truth = fundamentalFromMotion(K, kR, 3.0 * kT);
+  const EpipolarFit with_truth = estimateFundamental(noisy.p1, noisy.p2, options, &truth);
+  ASSERT_TRUE(with_truth.ok()) << with_truth.reason;
+  EXPECT_TRUE(with_truth.from_prior);
+  EXPECT_LT(medianTrueError(with_truth.F, noisy), 0.35);
+  EXPECT_LE(with_truth.iterations, plain.iterations);  // a good best hypothesis stops early
+  // A wrong prior (translation 30 deg off) loses to the samples: the same result as without.
+  const Eigen::Vector3d wrong_t = Eigen::AngleAxisd(0.52, Eigen::Vector3d::UnitY()) * kT;
+  const Eigen::Matrix3d wrong = fundamentalFromMotion(K, kR, wrong_t);
+  const EpipolarFit with_wrong = estimateFundamental(noisy.p1, noisy.p2, options, &wrong);
+  ASSERT_TRUE(with_wrong.ok()) << with_wrong.reason;
+  EXPECT_FALSE(with_wrong.from_prior);
+  EXPECT_LT(medianTrueError(with_wrong.F, noisy), 0.35);
+  // A zero prior (no translation) is ignored.
+  const Eigen::Matrix3d zero = Eigen::Matrix3d::Zero();
+  const EpipolarFit with_zero = estimateFundamental(noisy.p1, noisy.p2, options, &zero);
+  EXPECT_EQ(with_zero.F, plain.F);
+  EXPECT_FALSE(with_zero.from_prior);
+}
+
 }  // namespace
 }  // namespace semantic_flow

@@ -72,6 +72,20 @@ TEST(FlowPipeline, IdenticalFramesGiveZeroFlow) {
   EXPECT_LT(cv::norm(cv::mean(r.flow.flow)), 0.25);
 }
 
+TEST(FlowPipeline, AnEgoMotionPriorReachesTheBackgroundOnlyWithIntrinsics) {
+  const sf::SyntheticPair p = sf::generatePair(6, 0, cv::Size(320, 96));
+  sf::FlowPipeline pipeline(censusOptions());
+  sf::FramePair in = toInput(p);
+  EXPECT_EQ(pipeline.process(in).ego_prior, sf::EgoPriorUse::kNone);
+  in.ego_prior = p.ego;  // the true motion: a hypothesis or the fallback, never unused
+  const sf::PipelineResult with = pipeline.process(in);
+  EXPECT_NE(with.ego_prior, sf::EgoPriorUse::kNone) << with.objects[0].status_text;
+  EXPECT_EQ(with.objects[0].status, "ok") << with.objects[0].status_text;
+  // Its F would come from assumed intrinsics: not used.
+  in.intrinsics_known = false;
+  EXPECT_EQ(pipeline.process(in).ego_prior, sf::EgoPriorUse::kNone);
+}
+
 TEST(FlowPipeline, BadInputIsAClearError) {
   const sf::SyntheticPair p = sf::generatePair(8, 0, cv::Size(160, 48));
   sf::FlowPipeline pipeline(censusOptions());

@@ -86,6 +86,13 @@ enum class BackgroundStatus {
 };
 const char* toString(BackgroundStatus s);
 
+// What became of an ego-motion prior (estimateBackgroundFlow's prior_F, e.g. from tf): none
+// given; an extra RANSAC hypothesis that a SIFT sample out-ranked; the best-ranked hypothesis
+// (refined on its inliers, then used); or the fallback F because the SIFT estimate failed
+// (too few matches, degenerate, bad fit), used as it is.
+enum class EgoPriorUse { kNone, kRankedLower, kSelected, kFallback };
+const char* toString(EgoPriorUse u);
+
 struct BackgroundFlowResult {
   BackgroundStatus status = BackgroundStatus::kFailed;
   std::string status_text;
@@ -93,6 +100,7 @@ struct BackgroundFlowResult {
   bool has_essential = false;
   EssentialFit essential;                            // E (5-point), when intrinsics were known
   Eigen::Matrix3d F_used = Eigen::Matrix3d::Zero();  // what the flow used
+  EgoPriorUse prior_use = EgoPriorUse::kNone;
   Eigen::Matrix3d homography = Eigen::Matrix3d::Identity();  // kDegenerate only
   Eigen::Vector2d epipole = Eigen::Vector2d::Zero();         // o', image 2 (pixels)
   bool epipole_at_infinity = false;
@@ -121,16 +129,20 @@ struct BackgroundFlowResult {
 // foreground: CV_8U (!= 0 = some instance), image-sized, or empty. K: intrinsics (the camera's
 // when intrinsics_known, else e.g. assumedIntrinsics(size): only the de-rotation uses it then).
 // Throws Error on size/type mismatches; geometry failures are reported in the status.
+// prior_F (optional): the F of a known ego motion (x2^T F x1 = 0 at this resolution, e.g.
+// fundamentalFromMotion(K, tf's motion)); see EgoPriorUse for how it is used.
 BackgroundFlowResult estimateBackgroundFlow(const cv::Mat& image1, const cv::Mat& image2,
                                             const FeatureMap& features1,
                                             const FeatureMap& features2, const cv::Mat& foreground,
                                             const Eigen::Matrix3d& K, bool intrinsics_known,
-                                            const BackgroundFlowOptions& options = {});
+                                            const BackgroundFlowOptions& options = {},
+                                            const Eigen::Matrix3d* prior_F = nullptr);
 
 // ---- the steps, exposed for tests, the benchmark and other stages
 
 // Step 1 alone: SIFT matches on the background (keypoints of image 1 outside the dilated
-// foreground), F by RANSAC 8-point, and E (5-point) when intrinsics_known.
+// foreground), F by RANSAC 8-point (prior_F: an extra hypothesis, see estimateFundamental),
+// and E (5-point) when intrinsics_known.
 struct BackgroundGeometry {
   std::vector<cv::Point2f> p1, p2;  // ratio-test SIFT matches
   EpipolarFit fit;
@@ -141,7 +153,8 @@ struct BackgroundGeometry {
 BackgroundGeometry estimateBackgroundGeometry(const cv::Mat& image1, const cv::Mat& image2,
                                               const cv::Mat& foreground, const Eigen::Matrix3d& K,
                                               bool intrinsics_known,
-                                              const BackgroundFlowOptions& options = {});
+                                              const BackgroundFlowOptions& options = {},
+                                              const Eigen::Matrix3d* prior_F = nullptr);
 
 // Flow of omega along the lines of `field`: p' = rotated(p) + disparityFromOmega(delta, omega)
 // * direction(p). NaN omegas (or omega >= 1) give invalid pixels. Throws for an epipole at

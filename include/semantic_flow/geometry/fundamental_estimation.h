@@ -71,13 +71,19 @@ struct EpipolarFit {
   double truncated_cost = 0;    // sum over matches of min(e^2, threshold^2) (MSAC score)
   int iterations = 0;           // RANSAC samples drawn
   int homography_inliers = -1;  // inliers of F explained by the homography (-1: not tested)
+  bool from_prior = false;      // the prior hypothesis ranked best (and was refined)
   bool ok() const { return status == FitStatus::Ok; }
 };
 
 // p1[i] in image 1 matches p2[i] in image 2 (pixels, OpenCV convention).
+// prior (optional, e.g. the F of an odometry / tf ego motion): one extra hypothesis, ranked by
+// the same median criterion as the samples (and setting the adaptive sample count like them);
+// when it ranks best it is refined on its inliers like any winner (from_prior says so). A
+// zero or non-finite prior is ignored. It does not bypass the pre-checks or the final checks.
 EpipolarFit estimateFundamental(const std::vector<cv::Point2f>& p1,
                                 const std::vector<cv::Point2f>& p2,
-                                const FundamentalOptions& options = FundamentalOptions());
+                                const FundamentalOptions& options = FundamentalOptions(),
+                                const Eigen::Matrix3d* prior = nullptr);
 
 struct EssentialFit : EpipolarFit {
   Eigen::Matrix3d E = Eigen::Matrix3d::Zero();  // unit Frobenius norm

@@ -21,6 +21,7 @@
 
 #include "semantic_flow/background/background_flow.h"
 #include "semantic_flow/flow_field.h"
+#include "semantic_flow/geometry/rigid_motion.h"
 #include "semantic_flow/interpolation/dense_interpolation.h"
 #include "semantic_flow/matcher/cost_aggregation.h"
 #include "semantic_flow/matcher/feature_extractor.h"
@@ -87,6 +88,7 @@ struct PipelineResult {
   cv::Mat source;      // CV_8U FlowSource
   std::vector<ObjectReport> objects;  // [0] = background, then the instances by id
   StageTimings seconds;
+  EgoPriorUse ego_prior = EgoPriorUse::kNone;  // what the background made of FramePair::ego_prior
 };
 
 struct FramePair {
@@ -94,6 +96,12 @@ struct FramePair {
   cv::Mat instances1;      // CV_16U (or CV_8U) ids of frame 1, 0 = background; may be empty
   Eigen::Matrix3d K = Eigen::Matrix3d::Identity();
   bool intrinsics_known = false;  // false: K is assumed from the image size
+  // Optional known camera motion frame 1 -> frame 2 (X2 = R X1 + t, e.g. from tf / odometry; the
+  // scale of t does not matter). Its F = K^-T [t]x R K^-1 joins the background's RANSAC as one
+  // more hypothesis and stands in when the SIFT estimate fails (background_flow.h, EgoPriorUse).
+  // Used only with intrinsics_known (an F from assumed intrinsics would be a wrong constraint)
+  // and a translation (none: no F).
+  std::optional<RigidMotion> ego_prior;
 };
 
 class FlowPipeline {
@@ -109,8 +117,10 @@ class FlowPipeline {
   // Streaming use (the nodelet): each frame's features are computed once and kept for the next
   // pair. Returns the flow from the previous frame to this one, or nothing for the first frame
   // (and after reset()). `instances` are this frame's masks (used for the next pair).
+  // ego_prior: the camera motion from the previous frame to this one (see FramePair).
   std::optional<PipelineResult> push(const cv::Mat& image, const cv::Mat& instances,
-                                     const Eigen::Matrix3d& K, bool intrinsics_known);
+                                     const Eigen::Matrix3d& K, bool intrinsics_known,
+                                     const std::optional<RigidMotion>& ego_prior = std::nullopt);
   void reset();
 
   const PipelineOptions& options() const { return options_; }
@@ -121,7 +131,8 @@ class FlowPipeline {
   std::shared_ptr<const Frame> prepare(const cv::Mat& image, const cv::Mat& instances,
                                        const Eigen::Matrix3d& K, bool intrinsics_known,
                                        double* feature_seconds) const;
-  PipelineResult run(const Frame& a, const Frame& b, double feature_seconds) const;
+  PipelineResult run(const Frame& a, const Frame& b, double feature_seconds,
+                     const std::optional<RigidMotion>& ego_prior) const;
 
   PipelineOptions options_;
   std::unique_ptr<FeatureExtractor> extractor_;
