@@ -41,6 +41,14 @@
   <arg name="queue_size" default="5"/>
   <arg name="mask_timeout" default="1.0"/>
   <arg name="always_subscribe" default="false"/>
+  <!-- tf: sf_bag writes the ground-truth camera poses as world -> camera, so the nodelet uses
+       them as the ego-motion prior and reports its own estimate against them. fixed_frame:=""
+       turns that off (a bag without poses, e.g. one of independent pairs, has no such tf). -->
+  <arg name="fixed_frame" default="world"/>
+  <arg name="tf_timeout" default="0.1"/>
+  <arg name="max_cloud_depth" default="80.0"/>
+  <arg name="cloud_stride" default="2"/>
+  <arg name="marker_size" default="2.0"/>
 
   <param name="use_sim_time" value="$(arg use_sim_time)"/>
 
@@ -68,6 +76,11 @@
     <arg name="queue_size" value="$(arg queue_size)"/>
     <arg name="mask_timeout" value="$(arg mask_timeout)"/>
     <arg name="always_subscribe" value="$(arg always_subscribe)"/>
+    <arg name="fixed_frame" value="$(arg fixed_frame)"/>
+    <arg name="tf_timeout" value="$(arg tf_timeout)"/>
+    <arg name="max_cloud_depth" value="$(arg max_cloud_depth)"/>
+    <arg name="cloud_stride" value="$(arg cloud_stride)"/>
+    <arg name="marker_size" value="$(arg marker_size)"/>
   </include>
 
   <!-- The rviz config shows the nodelet's input as <namespace>/image: point it at the bag's. -->
