@@ -368,6 +368,9 @@ void FlowNodelet::imageCb(const sensor_msgs::ImageConstPtr& image) {
   {
     std::lock_guard<std::mutex> lock(input_mutex_);
     if (!last_synced_stamp_.isZero() && image->header.stamp == last_synced_stamp_) return;  // done
+    // Time going back starts a new sequence (a looping bag, or sf_bag's pairs, whose second
+    // frames carry no mask): wait for masks again instead of running on without them.
+    if (!last_stamp_.isZero() && image->header.stamp < last_stamp_) masks_missing_ = false;
     if (!masks_missing_) {
       // Wait for the mask; a newer image replaces an older waiting one but not its deadline.
       if (!waiting_) waiting_since_ = ros::WallTime::now();
