@@ -3,7 +3,10 @@
 add_library(semantic_flow_nodelet src/ros/flow_nodelet.cpp src/ros/message_conversions.cpp)
 target_include_directories(semantic_flow_nodelet PUBLIC ${catkin_INCLUDE_DIRS}
                            ${CATKIN_DEVEL_PREFIX}/include)
-target_link_libraries(semantic_flow_nodelet PUBLIC sf_pipeline ${catkin_LIBRARIES})
+target_link_libraries(semantic_flow_nodelet PUBLIC sf_pipeline sf_eval ${catkin_LIBRARIES})
+# A plugin's missing symbol otherwise shows only when the manager first calls it (sf_eval's
+# flowToColor, once something subscribed to flow_color): fail at link time instead.
+target_link_options(semantic_flow_nodelet PRIVATE -Wl,--no-undefined)
 if(TCMALLOC_LIB)
   target_link_libraries(semantic_flow_nodelet PUBLIC ${TCMALLOC_LIB})
 endif()
@@ -15,6 +18,13 @@ if(TCMALLOC_LIB)
   target_link_libraries(semantic_flow_node PRIVATE ${TCMALLOC_LIB})
 endif()
 
+# synthetic_drive: a synthetic drive published like a camera, each flow scored (demo.launch).
+add_executable(synthetic_drive src/ros/synthetic_drive_node.cpp)
+target_include_directories(synthetic_drive PRIVATE ${catkin_INCLUDE_DIRS}
+                           ${CATKIN_DEVEL_PREFIX}/include)
+target_link_libraries(synthetic_drive PRIVATE sf_synthetic sf_eval ${catkin_LIBRARIES})
+add_dependencies(synthetic_drive ${PROJECT_NAME}_generate_messages_cpp)
+
 # sf_bag: writes rosbags from drives, pairs or synthetic drives. Its core (src/ros/bag_*.cpp) is a
 # library so test_bag_writer can write and read back a bag.
 add_library(semantic_flow_bag STATIC src/ros/bag_sources.cpp src/ros/bag_writer.cpp)
@@ -23,7 +33,7 @@ target_link_libraries(semantic_flow_bag PUBLIC sf_synthetic sf_io ${catkin_LIBRA
 sf_tool(sf_bag)
 target_link_libraries(sf_bag PRIVATE semantic_flow_bag)
 
-install(TARGETS semantic_flow_nodelet semantic_flow_node
+install(TARGETS semantic_flow_nodelet semantic_flow_node synthetic_drive
   ARCHIVE DESTINATION ${CATKIN_PACKAGE_LIB_DESTINATION}
   LIBRARY DESTINATION ${CATKIN_PACKAGE_LIB_DESTINATION}
   RUNTIME DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
@@ -41,6 +51,16 @@ if(CATKIN_ENABLE_TESTING)
       roslaunch_add_file_check(${launch})
     endif()
   endforeach()
+  # rviz under Xvfb on demo.launch: screenshots checked not to be blank (scripts/rviz_screenshot.sh).
+  find_program(SF_XVFB_RUN xvfb-run)
+  find_program(SF_RVIZ rviz)
+  find_program(SF_IMPORT import)
+  if(SF_XVFB_RUN AND SF_RVIZ AND SF_IMPORT)
+    add_test(NAME rviz_screenshot
+             COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/scripts/rviz_screenshot.sh
+                     ${CMAKE_BINARY_DIR}/rviz_screenshot.png --build ${CMAKE_BINARY_DIR})
+    set_tests_properties(rviz_screenshot PROPERTIES TIMEOUT 400 SKIP_RETURN_CODE 77)
+  endif()
   # gtest without a master: sf_bag's writer, round trip through rosbag::View.
   catkin_add_gtest(test_bag_writer test/ros/test_bag_writer.cpp)
   if(TARGET test_bag_writer)
