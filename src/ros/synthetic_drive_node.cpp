@@ -667,7 +667,8 @@ class SyntheticDrive {
         mx = std::max(mx, latency_[k].second);
       }
       const size_t n = latency_.size() - (split ? 1 : 0);
-      std::printf("  latency: mean %.2f s, max %.2f s over %zu pairs", sum / n, mx, n);
+      std::printf("  latency: mean %.2f s, max %.2f s over %zu pair%s", sum / n, mx, n,
+                  n == 1 ? "" : "s");
       if (split) {
         std::printf(" (pair 0 apart: %.2f s, it includes frame 0's features and warm-up)",
                     latency_.front().second);
