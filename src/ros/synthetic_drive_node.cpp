@@ -416,7 +416,7 @@ class SyntheticDrive {
     }
     if (ros::ok()) {
       ROS_FATAL(
-          "synthetic_drive: no node publishing %s subscribed to %s within %.0f s "
+          "synthetic_drive: no node publishing %s subscribed to %s within %.1f s "
           "(~startup_timeout); is semantic_flow running, with matching topic names?",
           flow_sub_.getTopic().c_str(), image_pub_.getTopic().c_str(), p_.startup_timeout);
     }
@@ -545,7 +545,7 @@ class SyntheticDrive {
     if (ros::ok()) {
       std::lock_guard<std::mutex> lock(mutex_);
       if (latest_into_ < j) {
-        ROS_WARN("synthetic_drive: no flow into frame %d within %.0f s (~flow_timeout): going on",
+        ROS_WARN("synthetic_drive: no flow into frame %d within %.1f s (~flow_timeout): going on",
                  j, p_.flow_timeout);
       }
     }
