@@ -149,6 +149,9 @@ void FlowPipeline::setOptions(const PipelineOptions& options) {
   if (!(options.confident_fraction > 0 && options.confident_fraction <= 1)) {
     throw Error("FlowPipeline: confident_fraction must be in (0, 1]");
   }
+  for (double f : options.object_scales) {
+    if (!(f > 1.0 && f < 8.0)) throw Error("FlowPipeline: object_scales must be in (1, 8)");
+  }
   const bool reload = options.descriptor == Descriptor::kNetwork &&
                       (!extractor_ || options.model_path != options_.model_path ||
                        options.precision != options_.precision);
@@ -171,6 +174,11 @@ void FlowPipeline::setOptions(const PipelineOptions& options) {
 
 void FlowPipeline::reset() {
   previous_.reset();
+}
+
+FeatureMap FlowPipeline::computeFeatures(const cv::Mat& bgr) const {
+  return options_.descriptor == Descriptor::kCensus ? censusDescriptor(bgr)
+                                                    : extractor_->compute(bgr);
 }
 
 std::shared_ptr<const FlowPipeline::Frame> FlowPipeline::prepare(const cv::Mat& image,
@@ -208,11 +216,7 @@ std::shared_ptr<const FlowPipeline::Frame> FlowPipeline::prepare(const cv::Mat& 
   // Pixel centres: x_s = s * x + (s - 1) / 2 for area resampling; the half-pixel shift is far
   // below the matching precision and the inverse mapping below ignores it consistently.
   const auto t0 = Clock::now();
-  if (options_.descriptor == Descriptor::kCensus) {
-    f->features = censusDescriptor(f->image);
-  } else {
-    f->features = extractor_->compute(f->image);
-  }
+  f->features = computeFeatures(f->image);
   if (feature_seconds) *feature_seconds += since(t0);
   return f;
 }
@@ -323,11 +327,33 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
   fillEpipole(bg_rep.F, bg_rep);
   out.objects.push_back(bg_rep);
 
-  // 4. Objects.
+  // 4. Objects (the background's F, at the processing scale, is one of their hypotheses).
   t0 = Clock::now();
+  ObjectFlowInputs object_inputs;
+  if (bg.status == BackgroundStatus::kOk) object_inputs.background_F = bg.F_used;
+  // Features of shrunk copies of both frames for the scale-adaptive object costs.
+  std::vector<FeatureMap> shrunk1, shrunk2;
+  if (!ids.empty() && !options_.object_scales.empty()) {
+    const auto tf = Clock::now();
+    for (double f : options_.object_scales) {
+      for (const Frame* frame : {&a, &b}) {
+        cv::Mat small;
+        cv::resize(frame->image, small, cv::Size(), 1.0 / f, 1.0 / f, cv::INTER_AREA);
+        (frame == &a ? shrunk1 : shrunk2).push_back(computeFeatures(small));
+      }
+    }
+    for (size_t k = 0; k < options_.object_scales.size(); ++k) {
+      object_inputs.levels1.push_back({options_.object_scales[k], &shrunk1[k]});
+      object_inputs.levels2.push_back({options_.object_scales[k], &shrunk2[k]});
+    }
+    out.seconds.features += since(tf);
+    t0 = Clock::now();  // the objects' seconds leave the feature time out
+  }
+  FlowField semi_dense(cv::Mat(size, CV_32FC2, cv::Scalar(0, 0)), cv::Mat::zeros(size, CV_8U));
   for (size_t i = 0; i < ids.size(); ++i) {
-    const ObjectFlowResult r = estimateObjectFlow(a.features, b.features, masks[i],
-                                                  confident.matches, a.K, ids[i], object_opts);
+    const ObjectFlowResult r =
+        estimateObjectFlow(a.features, b.features, masks[i], confident.matches, a.K, ids[i],
+                           object_opts, object_inputs);
     const uchar src =
         static_cast<uchar>(r.status == ObjectFlowStatus::kFallback ? FlowSource::kObjectFallback
                                                                    : FlowSource::kObjectMatched);
@@ -335,6 +361,8 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
     r.flow.flow.copyTo(flow.flow, own);
     own.copyTo(flow.valid, own);
     source.setTo(src, own);
+    r.flow.flow.copyTo(semi_dense.flow, own);
+    own.copyTo(semi_dense.valid, own);
     ObjectReport rep;
     rep.instance_id = ids[i];
     rep.status = toString(r.status);
@@ -392,10 +420,15 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
     cv::resize(flow.valid, out.flow.valid, a.input_size, 0, 0, cv::INTER_NEAREST);
     cv::resize(source, out.source, a.input_size, 0, 0, cv::INTER_NEAREST);
     cv::resize(confidence, out.confidence, a.input_size, 0, 0, cv::INTER_LINEAR);
+    cv::resize(semi_dense.flow, out.objects_semi_dense.flow, a.input_size, 0, 0, cv::INTER_NEAREST);
+    out.objects_semi_dense.flow *= 1.0 / s;
+    cv::resize(semi_dense.valid, out.objects_semi_dense.valid, a.input_size, 0, 0,
+               cv::INTER_NEAREST);
   } else {
     out.flow = flow;
     out.source = source;
     out.confidence = confidence;
+    out.objects_semi_dense = semi_dense;
   }
   out.seconds.total = feature_seconds + since(t_start);
   return out;

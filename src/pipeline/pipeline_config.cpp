@@ -1,6 +1,9 @@
 #include "semantic_flow/pipeline/pipeline_config.h"
 
 #include <filesystem>
+#include <sstream>
+#include <string>
+#include <vector>
 
 #include "semantic_flow/error.h"
 
@@ -13,6 +16,40 @@ namespace semantic_flow {
 std::string defaultModelPath() {
   return std::string(SF_MODEL_DIR) + "/matcher_synthetic.sfnet";
 }
+
+namespace {
+
+std::string joinScales(const std::vector<double>& scales) {
+  if (scales.empty()) return "none";
+  std::ostringstream s;
+  for (size_t i = 0; i < scales.size(); ++i) s << (i ? "," : "") << scales[i];
+  return s.str();
+}
+
+std::vector<double> parseScales(const std::string& text) {
+  std::vector<double> out;
+  if (text == "none") return out;
+  std::istringstream in(text);
+  std::string item;
+  while (std::getline(in, item, ',')) {
+    size_t used = 0;
+    double v = 0;
+    try {
+      v = std::stod(item, &used);
+    } catch (const std::exception&) {
+      used = 0;
+    }
+    if (item.empty() || used != item.size() || !(v > 1.0 && v < 8.0)) {
+      throw Error("--object-scales must be 'none' or comma-separated factors in (1, 8) (got '" +
+                  text + "')");
+    }
+    out.push_back(v);
+  }
+  if (out.empty()) throw Error("--object-scales is empty (use 'none' to switch it off)");
+  return out;
+}
+
+}  // namespace
 
 void addPipelineArguments(CliArgs& args) {
   const PipelineOptions d;
@@ -43,7 +80,11 @@ void addPipelineArguments(CliArgs& args) {
       .option("superpixel-size", "PX", "slanted-plane superpixel size", false,
               std::to_string(d.background.planes.superpixel_size))
       .option("extrapolation-samples", "N", "vz-ratio samples towards the epipole (paper: 50)",
-              false, std::to_string(d.background.extrapolation_samples));
+              false, std::to_string(d.background.extrapolation_samples))
+      .option("object-scales", "LIST|none",
+              "shrink factors of the scale-adaptive object costs, comma-separated (none = the "
+              "paper's plain costs)",
+              false, joinScales(d.object_scales));
 }
 
 PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
@@ -83,6 +124,7 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   o.mask_erosion_px = args.getInt("mask-erosion");
   o.background.planes.superpixel_size = args.getInt("superpixel-size");
   o.background.extrapolation_samples = args.getInt("extrapolation-samples");
+  o.object_scales = parseScales(args.get("object-scales"));
   if (o.topk.k < 1 || o.aggregation.window < 1 || o.aggregation.window % 2 == 0) {
     throw Error("--top-k must be >= 1 and --aggregation-window odd and >= 1");
   }

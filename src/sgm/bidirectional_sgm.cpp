@@ -38,10 +38,12 @@ BidirectionalSgmResult sgmWithLeftRightCheck(
     const FeatureMap& f1, const FeatureMap& f2, const EpipolarSearch& fwd,
     const std::function<EpipolarSearch(const cv::Mat& footprint2)>& make_backward,
     const EpipolarCostOptions& cost, const SgmParams& sgm, float lr_tolerance_px,
-    int backward_dilation_px) {
+    int backward_dilation_px, const std::vector<ScaledFeatures>& levels1,
+    const std::vector<ScaledFeatures>& levels2) {
   BidirectionalSgmResult r;
   auto t0 = std::chrono::steady_clock::now();
-  r.forward = semiGlobalMatching(buildEpipolarCostVolume(f1, f2, fwd, cost), fwd.mask, sgm);
+  r.forward = semiGlobalMatching(buildEpipolarCostVolume(f1, f2, fwd, cost, levels1, levels2),
+                                 fwd.mask, sgm);
   r.sgm_valid = cv::countNonZero(r.forward.label >= 0);
   r.seconds_forward = since(t0);
   r.kept = cv::Mat(fwd.roi.size(), CV_32F, cv::Scalar(kSgmInvalidLabel));
@@ -51,7 +53,8 @@ BidirectionalSgmResult sgmWithLeftRightCheck(
   if (cv::countNonZero(footprint) == 0) return r;
   t0 = std::chrono::steady_clock::now();
   const EpipolarSearch bwd = make_backward(footprint);
-  r.backward = semiGlobalMatching(buildEpipolarCostVolume(f2, f1, bwd, cost), bwd.mask, sgm);
+  r.backward = semiGlobalMatching(buildEpipolarCostVolume(f2, f1, bwd, cost, levels2, levels1),
+                                  bwd.mask, sgm);
   r.backward_ran = true;
   r.seconds_backward = since(t0);
 

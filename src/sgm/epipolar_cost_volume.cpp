@@ -36,6 +36,55 @@ float bilinearScore(const float* fa, const FeatureMap& fb, float x, float y) {
   return s;
 }
 
+// The bilinear feature of `f` at (x, y) of its own pixel grid; false outside it.
+bool sampleFeature(const FeatureMap& f, float x, float y, float* out) {
+  if (!(x >= 0.f && y >= 0.f && x <= f.width - 1 && y <= f.height - 1)) return false;
+  const int x0 = std::min(static_cast<int>(x), std::max(0, f.width - 2));
+  const int y0 = std::min(static_cast<int>(y), std::max(0, f.height - 2));
+  const int x1 = std::min(x0 + 1, f.width - 1), y1 = std::min(y0 + 1, f.height - 1);
+  const float ax = x - x0, ay = y - y0;
+  const float w00 = (1 - ax) * (1 - ay), w10 = ax * (1 - ay), w01 = (1 - ax) * ay, w11 = ax * ay;
+  const float *a = f.at(x0, y0), *b = f.at(x1, y0), *c = f.at(x0, y1), *d = f.at(x1, y1);
+  for (int i = 0; i < f.dim; ++i) out[i] = w00 * a[i] + w10 * b[i] + w01 * c[i] + w11 * d[i];
+  return true;
+}
+
+// The shrunk-copy features of one image (its full-size map is passed separately).
+struct Pyramid {
+  std::vector<ScaledFeatures> levels;
+  std::vector<float> log_scales;              // per level
+  std::vector<float> to_level_x, to_level_y;  // level size / full size, per axis
+
+  Pyramid(const FeatureMap& f, const std::vector<ScaledFeatures>& l) : levels(l) {
+    for (const ScaledFeatures& s : levels) {
+      if (!s.features || s.features->empty() || s.features->dim != f.dim || !(s.scale > 1.0)) {
+        throw Error("buildEpipolarCostVolume: scaled features need scale > 1 and the same dim");
+      }
+      log_scales.push_back(static_cast<float>(std::log(s.scale)));
+      to_level_x.push_back(static_cast<float>(s.features->width) / f.width);
+      to_level_y.push_back(static_cast<float>(s.features->height) / f.height);
+    }
+  }
+  // The level (-1 = full size) whose scale is nearest to exp(log_e), log_e >= 0.
+  int nearest(float log_e) const {
+    int best = -1;
+    float dist = log_e;
+    for (size_t i = 0; i < levels.size(); ++i) {
+      const float d = std::abs(log_scales[i] - log_e);
+      if (d < dist) {
+        dist = d;
+        best = static_cast<int>(i);
+      }
+    }
+    return best;
+  }
+  // A full-size position on a level's grid (pixel centres at (x + 0.5) * level / full - 0.5, as
+  // cv::resize places them).
+  cv::Point2f toLevel(int level, cv::Point2f p) const {
+    return {(p.x + 0.5f) * to_level_x[level] - 0.5f, (p.y + 0.5f) * to_level_y[level] - 0.5f};
+  }
+};
+
 // The paper's cost aggregation on one label slice: `iterations` times the mean over a
 // window x window neighbourhood of the pixels that have a score (inside the search's mask and
 // in view). Pixels without a score keep NaN.
@@ -77,6 +126,15 @@ cv::Point2f EpipolarSearch::position(int x, int y, float label) const {
   return {q[0] + d * dir[0], q[1] + d * dir[1]};
 }
 
+float EpipolarSearch::expansion(int x, int y, float label) const {
+  if (!has_epipole) return 1.f;
+  const cv::Vec2f q = origin.at<cv::Vec2f>(y, x);
+  const float from = std::hypot(q[0] - epipole.x, q[1] - epipole.y);
+  const cv::Point2f p = position(x, y, label);
+  const float to = std::hypot(p.x - epipole.x, p.y - epipole.y);
+  return from > 1e-3f ? to / from : 1.f;
+}
+
 EpipolarSearch makeEpipolarSearch(const EpipolarLineField& field, const cv::Rect& roi,
                                   const cv::Mat& mask_roi, std::vector<float> steps,
                                   bool scale_by_delta) {
@@ -89,6 +147,11 @@ EpipolarSearch makeEpipolarSearch(const EpipolarLineField& field, const cv::Rect
   }
   EpipolarSearch s;
   s.roi = roi;
+  s.has_epipole = !field.epipoleAtInfinity();
+  if (s.has_epipole) {
+    s.epipole = cv::Point2f(static_cast<float>(field.epipole().x()),
+                            static_cast<float>(field.epipole().y()));
+  }
   s.mask = mask_roi.clone();
   s.steps = std::move(steps);
   s.origin.create(roi.size(), CV_32FC2);
@@ -111,7 +174,9 @@ EpipolarSearch makeEpipolarSearch(const EpipolarLineField& field, const cv::Rect
 }
 
 CostVolume buildEpipolarCostVolume(const FeatureMap& fa, const FeatureMap& fb,
-                                   const EpipolarSearch& search, const EpipolarCostOptions& o) {
+                                   const EpipolarSearch& search, const EpipolarCostOptions& o,
+                                   const std::vector<ScaledFeatures>& levels_a,
+                                   const std::vector<ScaledFeatures>& levels_b) {
   const cv::Rect& roi = search.roi;
   if (fa.dim != fb.dim || fa.empty() || fb.empty()) {
     throw Error("buildEpipolarCostVolume: feature maps are empty or of different dimension");
@@ -125,15 +190,42 @@ CostVolume buildEpipolarCostVolume(const FeatureMap& fa, const FeatureMap& fb,
   // Planar scores (one roi-sized slice per label) for the window aggregation.
   std::vector<cv::Mat> slices(n);
   for (auto& s : slices) s = cv::Mat(roi.size(), CV_32F, cv::Scalar(std::nanf("")));
+  const Pyramid pa(fa, levels_a), pb(fb, levels_b);
+  const bool adaptive = !pa.levels.empty() || !pb.levels.empty();
   cv::parallel_for_(cv::Range(0, roi.height), [&](const cv::Range& r) {
+    // Per pixel: image A's feature at each of its levels, sampled when first needed.
+    std::vector<float> a_level(pa.levels.size() * fa.dim);
+    std::vector<int8_t> a_state(pa.levels.size());  // 0 unknown, 1 sampled, -1 outside
     for (int y = r.start; y < r.end; ++y) {
       const uchar* m = search.mask.ptr<uchar>(y);
       for (int x = 0; x < roi.width; ++x) {
         if (!m[x]) continue;
         const float* f = fa.at(x + roi.x, y + roi.y);
+        std::fill(a_state.begin(), a_state.end(), 0);
         for (int k = 0; k < n; ++k) {
           const cv::Point2f pos = search.position(x, y, static_cast<float>(k));
-          slices[k].at<float>(y, x) = bilinearScore(f, fb, pos.x, pos.y);
+          float score = std::nanf("");
+          const float log_e =
+              adaptive ? std::log(std::max(search.expansion(x, y, static_cast<float>(k)), 1e-3f))
+                       : 0.f;
+          const int lb = log_e > 0 ? pb.nearest(log_e) : -1;
+          const int la = log_e < 0 ? pa.nearest(-log_e) : -1;
+          if (lb >= 0) {
+            const cv::Point2f q = pb.toLevel(lb, pos);
+            score = bilinearScore(f, *pb.levels[lb].features, q.x, q.y);
+          } else if (la >= 0) {
+            float* fl = a_level.data() + static_cast<size_t>(la) * fa.dim;
+            if (a_state[la] == 0) {
+              const cv::Point2f q = pa.toLevel(
+                  la, cv::Point2f(static_cast<float>(x + roi.x), static_cast<float>(y + roi.y)));
+              a_state[la] = sampleFeature(*pa.levels[la].features, q.x, q.y, fl) ? 1 : -1;
+            }
+            // A's patch shrunk to B's size against B's full-size feature.
+            if (a_state[la] > 0) score = bilinearScore(fl, fb, pos.x, pos.y);
+          } else {
+            score = bilinearScore(f, fb, pos.x, pos.y);
+          }
+          slices[k].at<float>(y, x) = score;
         }
       }
     }

@@ -31,6 +31,50 @@ void useNetworkMatches(ObjectFlowResult& r, const cv::Mat& mask, const FlowField
   r.lr_kept = cv::countNonZero(r.flow.valid);
 }
 
+// The background's F scored on the object's matches as estimateFundamental scores its winner
+// (symmetric epipolar distance, inliers within the threshold, median squared error over all).
+// Ok when at least `min_matches` matches and `min_inlier_ratio` of them are inliers; no
+// refinement (the object's matches would pull it towards their noise).
+EpipolarFit scoreBackgroundF(const Eigen::Matrix3d& F, const std::vector<cv::Point2f>& p1,
+                             const std::vector<cv::Point2f>& p2, const FundamentalOptions& fo,
+                             int min_matches, double min_inlier_ratio) {
+  EpipolarFit fit;
+  fit.F = F;
+  fit.num_matches = static_cast<int>(p1.size());
+  fit.inliers.assign(p1.size(), 0);
+  if (p1.empty()) return fit;
+  std::vector<Eigen::Vector2d> a(p1.size()), b(p2.size());
+  for (size_t i = 0; i < p1.size(); ++i) {
+    a[i] = Eigen::Vector2d(p1[i].x, p1[i].y);
+    b[i] = Eigen::Vector2d(p2[i].x, p2[i].y);
+  }
+  std::vector<double> err = squaredEpipolarErrors(F, a, b);
+  const double thr2 = fo.inlier_threshold_px * fo.inlier_threshold_px;
+  double sum = 0;
+  for (size_t i = 0; i < err.size(); ++i) {
+    fit.truncated_cost += std::min(err[i], thr2);
+    if (err[i] > thr2) continue;
+    fit.inliers[i] = 1;
+    ++fit.num_inliers;
+    sum += err[i];
+  }
+  fit.inlier_rms_px = fit.num_inliers ? std::sqrt(sum / fit.num_inliers) : 0;
+  std::nth_element(err.begin(), err.begin() + static_cast<std::ptrdiff_t>(err.size() / 2),
+                   err.end());
+  fit.median_sq_error = err[err.size() / 2];
+  const bool enough = fit.num_matches >= min_matches && fit.num_inliers >= min_matches;
+  if (enough && fit.num_inliers >= min_inlier_ratio * fit.num_matches) {
+    fit.status = FitStatus::Ok;
+  } else {
+    fit.status = enough ? FitStatus::BadFit : FitStatus::TooFewMatches;
+    std::ostringstream s;
+    s << "background F: " << fit.num_inliers << " of " << fit.num_matches << " matches within "
+      << fo.inlier_threshold_px << " px";
+    fit.reason = s.str();
+  }
+  return fit;
+}
+
 std::vector<float> rangeSteps(const std::vector<float>& disparities, const ObjectFlowOptions& o,
                               float* lo_out, float* hi_out) {
   const float lo = percentile(disparities, 0.02) - o.disparity_margin_px;
@@ -66,7 +110,9 @@ std::vector<float> disparitySteps(float lo, float hi, int max_labels) {
 
 ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, const cv::Mat& mask,
                                     const FlowField& confident, const Eigen::Matrix3d& K,
-                                    int instance_id, const ObjectFlowOptions& o) {
+                                    int instance_id, const ObjectFlowOptions& o,
+                                    const ObjectFlowInputs& in) {
+  const Eigen::Matrix3d& background_F = in.background_F;
   const auto t0 = std::chrono::steady_clock::now();
   const cv::Size size(f1.width, f1.height);
   if (mask.size() != size || mask.type() != CV_8UC1 || confident.size() != size ||
@@ -99,6 +145,17 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
   }
   r.confident_matches = static_cast<int>(p1.size());
   r.fit = estimateFundamental(p1, p2, o.fundamental);
+  if (o.background_hypothesis && background_F.allFinite() && background_F.norm() > 0) {
+    EpipolarFit bg =
+        scoreBackgroundF(background_F, p1, p2, o.fundamental, std::max(8, o.min_background_matches),
+                         o.background_min_inlier_ratio);
+    if (bg.ok() && (!r.fit.ok() || bg.median_sq_error <= r.fit.median_sq_error)) {
+      r.fit = std::move(bg);
+      r.background_F = true;
+    } else if (!r.fit.ok()) {
+      r.fit.reason += "; " + bg.reason;
+    }
+  }
   if (!r.fit.ok()) {
     useNetworkMatches(r, mask, confident,
                       std::string(toString(r.fit.status)) + ": " + r.fit.reason);
@@ -133,8 +190,9 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
     const cv::Rect roi2 = cv::boundingRect(mask2);
     return makeEpipolarSearch(back, roi2, mask2(roi2), steps_b, false);
   };
-  const BidirectionalSgmResult both = sgmWithLeftRightCheck(
-      f1, f2, search, make_backward, o.cost, o.sgm, o.lr_tolerance_px, o.backward_dilation_px);
+  const BidirectionalSgmResult both =
+      sgmWithLeftRightCheck(f1, f2, search, make_backward, o.cost, o.sgm, o.lr_tolerance_px,
+                            o.backward_dilation_px, in.levels1, in.levels2);
   r.sgm_valid = both.sgm_valid;
   if (!both.backward_ran) {
     r.status = ObjectFlowStatus::kOk;
@@ -156,9 +214,10 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
   }
   r.status = ObjectFlowStatus::kOk;
   std::ostringstream text;
-  text << "ok: F from " << r.fit.num_inliers << "/" << r.fit.num_matches << " matches, rms "
-       << r.fit.inlier_rms_px << " px; " << steps.size() << " labels [" << r.disparity_min << ", "
-       << r.disparity_max << "] px; kept " << r.lr_kept << "/" << r.sgm_valid << " after LR";
+  text << "ok: " << (r.background_F ? "background " : "") << "F from " << r.fit.num_inliers << "/"
+       << r.fit.num_matches << " matches, rms " << r.fit.inlier_rms_px << " px; " << steps.size()
+       << " labels [" << r.disparity_min << ", " << r.disparity_max << "] px; kept " << r.lr_kept
+       << "/" << r.sgm_valid << " after LR";
   r.status_text = text.str();
   return finish();
 }

@@ -178,3 +178,62 @@ TEST(ObjectFlow, EmptyMaskAndBadSizes) {
             sf::ObjectFlowStatus::kEmpty);
   EXPECT_THROW(sf::estimateObjectFlow(f, f, cv::Mat::zeros(10, 10, CV_8U), m, s.K, 1), sf::Error);
 }
+
+TEST(ObjectFlow, TooFewMatchesForAFitStillConfirmTheBackgroundF) {
+  // A parked car moves with the background: the background's F is its F, and a dozen matches
+  // (too few to fit F themselves) suffice to check it.
+  const sf::RigidMotion motion(sf::rotationY(0.01), Eigen::Vector3d(0.05, 0.0, -1.0));
+  const PlaneScene s(motion);
+  const sf::FlowField few = s.matches(20, 0.0);
+  ASSERT_LT(cv::countNonZero(few.valid), sf::FundamentalOptions().min_matches);
+  sf::ObjectFlowInputs in;
+  in.background_F = sf::fundamentalFromMotion(s.K, motion);
+  const sf::FeatureMap f1 = s.features(false), f2 = s.features(true);
+  const sf::ObjectFlowResult r = sf::estimateObjectFlow(f1, f2, s.mask(), few, s.K, 4, {}, in);
+  ASSERT_EQ(r.status, sf::ObjectFlowStatus::kOk) << r.status_text;
+  EXPECT_TRUE(r.background_F);
+  double fl = 0, epe = 0, density = 0;
+  score(s, r.flow, &fl, &epe, &density);
+  EXPECT_LT(fl, 1.0) << r.status_text;
+  EXPECT_GT(density, 60.0) << r.status_text;
+  // Without the background's F the same object falls back.
+  EXPECT_EQ(sf::estimateObjectFlow(f1, f2, s.mask(), few, s.K, 4).status,
+            sf::ObjectFlowStatus::kFallback);
+  // With the hypothesis switched off too.
+  sf::ObjectFlowOptions off;
+  off.background_hypothesis = false;
+  EXPECT_EQ(sf::estimateObjectFlow(f1, f2, s.mask(), few, s.K, 4, off, in).status,
+            sf::ObjectFlowStatus::kFallback);
+}
+
+TEST(ObjectFlow, AMovingObjectKeepsItsOwnF) {
+  // The background's F (forward ego motion) does not explain a car crossing the road.
+  const sf::RigidMotion motion(Eigen::Matrix3d::Identity(), Eigen::Vector3d(1.2, 0.0, 0.0));
+  const PlaneScene s(motion);
+  sf::ObjectFlowInputs in;
+  in.background_F = sf::fundamentalFromMotion(
+      s.K, sf::RigidMotion(Eigen::Matrix3d::Identity(), Eigen::Vector3d(0.0, 0.0, -1.0)));
+  const sf::ObjectFlowResult r = sf::estimateObjectFlow(
+      s.features(false), s.features(true), s.mask(), s.matches(3, 0.2), s.K, 5, {}, in);
+  ASSERT_EQ(r.status, sf::ObjectFlowStatus::kOk) << r.status_text;
+  EXPECT_FALSE(r.background_F) << r.status_text;
+}
+
+TEST(ObjectFlow, BackgroundFNeedsFewerInliersThanAFreeFit) {
+  // 65 % of the matches are gross outliers: too many for a free F (it needs half of them as
+  // inliers), not for the background's F, whose inliers are significant at 25 %.
+  const sf::RigidMotion motion(sf::rotationY(0.01), Eigen::Vector3d(0.05, 0.0, -1.0));
+  const PlaneScene s(motion);
+  const sf::FlowField noisy = s.matches(3, 0.65);
+  const sf::FeatureMap f1 = s.features(false), f2 = s.features(true);
+  const sf::ObjectFlowResult own = sf::estimateObjectFlow(f1, f2, s.mask(), noisy, s.K, 6);
+  EXPECT_EQ(own.status, sf::ObjectFlowStatus::kFallback) << own.status_text;
+  sf::ObjectFlowInputs in;
+  in.background_F = sf::fundamentalFromMotion(s.K, motion);
+  const sf::ObjectFlowResult r = sf::estimateObjectFlow(f1, f2, s.mask(), noisy, s.K, 6, {}, in);
+  ASSERT_EQ(r.status, sf::ObjectFlowStatus::kOk) << r.status_text;
+  EXPECT_TRUE(r.background_F);
+  double fl = 0, epe = 0, density = 0;
+  score(s, r.flow, &fl, &epe, &density);
+  EXPECT_LT(fl, 1.0) << r.status_text;
+}

@@ -7,8 +7,9 @@
 //   2. top-K matching + the paper's cost aggregation + the 60 % confidence selection,
 //   3. the background: F from SIFT outside the masks, SGM over vz-ratios, extrapolation,
 //      slanted planes (background_flow.h),
-//   4. every instance: F from its confident matches, SGM along its epipolar lines, left-right
-//      check, or the network's matches as fallback (object_flow.h),
+//   4. every instance: F from its confident matches (or the background's F where that explains
+//      them as well), SGM along its epipolar lines (scale-adaptive costs), left-right check, or
+//      the network's matches as fallback (object_flow.h),
 //   5. EpicFlow interpolation of each object's holes from its own matches (so motion does not
 //      leak across the mask border), a global fill of what is left, and one variational step.
 #include <memory>
@@ -50,6 +51,10 @@ struct PipelineOptions {
   // Masks: > 0 erodes, < 0 dilates every instance by that many pixels before use.
   int mask_erosion_px = 0;
   ObjectFlowOptions object;
+  // Scale-adaptive costs for the objects (buildEpipolarCostVolume; not in the paper): features
+  // of both frames are also computed on copies shrunk by these factors when the pair has
+  // instances. Empty = the plain costs.
+  std::vector<double> object_scales = {1.15, 1.32, 1.52};
   BackgroundFlowOptions background;
   InterpolationOptions interpolation;
 };
@@ -89,6 +94,10 @@ struct PipelineResult {
   std::vector<ObjectReport> objects;  // [0] = background, then the instances by id
   StageTimings seconds;
   EgoPriorUse ego_prior = EgoPriorUse::kNone;  // what the background made of FramePair::ego_prior
+  // The instances' semi-dense flow before any interpolation or refinement (SGM after the
+  // left-right check, or the fallback matches), at the input size (nearest-neighbour from the
+  // processing scale); valid on those pixels only. For benchmarks (sf_object_bench).
+  FlowField objects_semi_dense;
 };
 
 struct FramePair {
@@ -131,6 +140,7 @@ class FlowPipeline {
   std::shared_ptr<const Frame> prepare(const cv::Mat& image, const cv::Mat& instances,
                                        const Eigen::Matrix3d& K, bool intrinsics_known,
                                        double* feature_seconds) const;
+  FeatureMap computeFeatures(const cv::Mat& bgr) const;  // the configured descriptor
   PipelineResult run(const Frame& a, const Frame& b, double feature_seconds,
                      const std::optional<RigidMotion>& ego_prior) const;
 

@@ -13,7 +13,7 @@ std::string defaultModelPath();
 
 // Declares --model, --descriptor, --precision, --scale, --top-k, --aggregation-iterations,
 // --aggregation-window, --confident-fraction, --match-stride, --p1, --p2, --ransac-threshold,
-// --mask-erosion, --superpixel-size, --extrapolation-samples.
+// --mask-erosion, --superpixel-size, --extrapolation-samples, --object-scales.
 void addPipelineArguments(CliArgs& args);
 // Reads them back (defaults = the paper's). Throws semantic_flow::Error on bad values.
 PipelineOptions pipelineOptionsFromArguments(const CliArgs& args);

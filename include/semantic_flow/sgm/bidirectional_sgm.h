@@ -7,6 +7,7 @@
 // (where the forward winners landed, dilated), because only the caller knows its own reverse
 // parameterisation (label range, F^T, region of the rotational fit).
 #include <functional>
+#include <vector>
 
 #include <opencv2/core.hpp>
 
@@ -35,10 +36,13 @@ cv::Mat forwardFootprint(const EpipolarSearch& forward, const cv::Mat& labels, c
 // `make_backward(footprint)` (footprint: forwardFootprint of the forward winners), runs SGM on
 // it (features2 -> features1) and keeps the forward labels whose round trip is within
 // `lr_tolerance_px`. `make_backward` is not called when the footprint is empty.
+// `levels1` / `levels2`: shrunk-image features of frame 1 / 2 for scale-adaptive costs (see
+// buildEpipolarCostVolume; both directions use them), or empty.
 BidirectionalSgmResult sgmWithLeftRightCheck(
     const FeatureMap& features1, const FeatureMap& features2, const EpipolarSearch& forward,
     const std::function<EpipolarSearch(const cv::Mat& footprint2)>& make_backward,
     const EpipolarCostOptions& cost, const SgmParams& sgm, float lr_tolerance_px,
-    int backward_dilation_px);
+    int backward_dilation_px, const std::vector<ScaledFeatures>& levels1 = {},
+    const std::vector<ScaledFeatures>& levels2 = {});
 
 }  // namespace semantic_flow

@@ -27,7 +27,10 @@
 namespace semantic_flow {
 
 struct EpipolarSearch {
-  cv::Rect roi;              // the pixels of image A the search covers (image-A coordinates)
+  cv::Rect roi;  // the pixels of image A the search covers (image-A coordinates)
+  // The epipole of image B (pixels) when it is finite: the centre of the lines' expansion.
+  bool has_epipole = false;
+  cv::Point2f epipole;
   cv::Mat mask;              // CV_8U, roi size: pixels taking part
   cv::Mat origin;            // CV_32FC2, roi size: q(p) in image-B coordinates
   cv::Mat direction;         // CV_32FC2, roi size: unit search direction
@@ -40,6 +43,18 @@ struct EpipolarSearch {
   float disparity(int x, int y, float label) const;
   // Image-B position of a (sub-pixel) label at roi pixel (x, y).
   cv::Point2f position(int x, int y, float label) const;
+  // How much the image around roi pixel (x, y) is magnified from image A to image B when the
+  // label is right: |position - o'| / |origin - o'| (o' the epipole) -- for a translation and a
+  // fronto-parallel surface exactly the scale change 1 / (1 - vz-ratio); 1 without a finite
+  // epipole (motion parallel to the image plane does not change the scale).
+  float expansion(int x, int y, float label) const;
+};
+
+// Features of one image computed on a resized copy, for matching across a scale change: the
+// image was resized by 1 / scale (scale > 1 shrinks it) before the features were computed.
+struct ScaledFeatures {
+  double scale = 1.0;
+  const FeatureMap* features = nullptr;  // not owned
 };
 
 // A search over the pixels of `mask_roi` (roi-sized CV_8U) of `roi` with the line geometry of
@@ -60,8 +75,19 @@ struct EpipolarCostOptions {
 
 // Costs of `search` between features of image A and image B (full-image feature maps).
 // Throws Error when the search does not fit the feature maps or has no labels.
+//
+// Scale-adaptive matching (optional; not in the paper): objects close to the camera grow by
+// 20-50 % from one frame to the next, and the network's fixed-size patches then no longer look
+// alike (measured with sf_object_bench). With `levels_a` / `levels_b` (features of shrunk copies
+// of image A / B, scales > 1), each label's score compares patches at about the same physical
+// size: a label magnifying by e = expansion() > 1 compares A's full-size feature with B's
+// level whose scale is nearest to e (in log scale; full size when none is nearer), a label with
+// e < 1 compares A's level nearest to 1 / e with B's full-size feature. Empty lists give the
+// plain costs.
 CostVolume buildEpipolarCostVolume(const FeatureMap& features_a, const FeatureMap& features_b,
                                    const EpipolarSearch& search,
-                                   const EpipolarCostOptions& options = EpipolarCostOptions());
+                                   const EpipolarCostOptions& options = EpipolarCostOptions(),
+                                   const std::vector<ScaledFeatures>& levels_a = {},
+                                   const std::vector<ScaledFeatures>& levels_b = {});
 
 }  // namespace semantic_flow

@@ -37,13 +37,30 @@ struct ObjectFlowOptions {
   float lr_tolerance_px = 1.5f;
   // Backward search region: the forward matches splatted into image 2, dilated by this.
   int backward_dilation_px = 4;
+  // The background's F (when the caller passes one) as one more hypothesis: parked cars move
+  // exactly with the background, and so do the epipolar lines of cars driving parallel to the
+  // camera. It is scored on the object's own matches like the RANSAC winner (inliers within its
+  // threshold; when both pass their checks, the lower median squared epipolar distance wins).
+  // Its parameters come from the background, so a fit that the object's matches alone cannot
+  // determine (too few of them, collinear, explained by a homography) can still be checked
+  // against it: min_background_matches matches suffice.
+  bool background_hypothesis = true;
+  int min_background_matches = 8;
+  // A fixed hypothesis needs fewer inliers than one fitted to the matches to be significant: a
+  // uniformly wrong match lands within 1 px of a given line by chance 1-2 % of the time in the
+  // matcher's 400x200 window, while a free F (7 parameters) absorbs far more. So the background's F
+  // is accepted with this share of inliers (the free fit needs FundamentalOptions::
+  // min_inlier_ratio); measured with sf_object_bench: objects whose own fit failed on bad
+  // matches are better served by SGM along the background's lines than by those matches.
+  double background_min_inlier_ratio = 0.25;
 };
 
 struct ObjectFlowResult {
   int instance_id = 0;
   ObjectFlowStatus status = ObjectFlowStatus::kEmpty;
   std::string status_text;
-  EpipolarFit fit;  // F and its RANSAC statistics (also on fallback)
+  EpipolarFit fit;            // F and its RANSAC statistics (also on fallback)
+  bool background_F = false;  // fit.F is the background's F (see ObjectFlowOptions)
   Eigen::Vector2d epipole = Eigen::Vector2d::Zero();  // image 2, pixels (if finite)
   bool epipole_at_infinity = false;
   int pixels = 0;             // mask pixels
@@ -55,13 +72,24 @@ struct ObjectFlowResult {
   double seconds = 0;
 };
 
+// Per-frame inputs beyond the features, all optional.
+struct ObjectFlowInputs {
+  // The background's F (x2^T F x1 = 0, same scale as the features), or zero when there is none
+  // (see ObjectFlowOptions::background_hypothesis).
+  Eigen::Matrix3d background_F = Eigen::Matrix3d::Zero();
+  // Features of shrunk copies of frame 1 / frame 2 for scale-adaptive costs
+  // (buildEpipolarCostVolume), or empty.
+  std::vector<ScaledFeatures> levels1, levels2;
+};
+
 // `mask`: CV_8U image-sized, the object's pixels in image 1. `confident`: the matcher's
 // confident matches (FlowField, valid where confident) for the whole image. `features1/2`:
 // full-image features of both frames. `K`: intrinsics (assumedIntrinsics(size) when unknown).
 ObjectFlowResult estimateObjectFlow(const FeatureMap& features1, const FeatureMap& features2,
                                     const cv::Mat& mask, const FlowField& confident,
                                     const Eigen::Matrix3d& K, int instance_id,
-                                    const ObjectFlowOptions& options = ObjectFlowOptions());
+                                    const ObjectFlowOptions& options = ObjectFlowOptions(),
+                                    const ObjectFlowInputs& inputs = ObjectFlowInputs());
 
 // The disparity labels for a range [lo, hi] (pixels): 1 px steps, or max_labels evenly spaced.
 std::vector<float> disparitySteps(float lo, float hi, int max_labels);

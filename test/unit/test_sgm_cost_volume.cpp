@@ -1,0 +1,176 @@
+// Tests of the epipolar cost volume's scale-adaptive scores: image B is image A magnified (or
+// shrunk) by 1.3 about the epipole, and only the shrunk copy's features resemble A's, so the
+// right labels win exactly when the cost volume reads the level that undoes the scale change.
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <random>
+#include <vector>
+
+#include <opencv2/imgproc.hpp>
+
+#include "semantic_flow/error.h"
+#include "semantic_flow/geometry/epipolar.h"
+#include "semantic_flow/geometry/epipolar_lines.h"
+#include "semantic_flow/sgm/epipolar_cost_volume.h"
+#include "semantic_flow/sgm/sgm_kernel.h"
+
+namespace semantic_flow {
+namespace {
+
+constexpr double kScale = 1.3;
+
+// A smooth random texture of `dim` channels: (sin, cos) pairs of plane waves of random
+// direction and phase, so that the dot product of two features is the sum of the cosines of
+// their phase differences -- largest, for every pixel alike, where the points coincide.
+struct Texture {
+  std::vector<Eigen::Vector3d> waves;  // (fx, fy, phase) per channel pair, rad per pixel
+  Texture(int dim, unsigned seed) {
+    std::mt19937 rng(seed);
+    std::uniform_real_distribution<double> f(-0.5, 0.5), ph(0, 6.28);
+    for (int c = 0; c < dim / 2; ++c) waves.emplace_back(f(rng), f(rng), ph(rng));
+  }
+  void at(const Eigen::Vector2d& p, float* out) const {
+    for (size_t c = 0; c < waves.size(); ++c) {
+      const double phase = waves[c].x() * p.x() + waves[c].y() * p.y() + waves[c].z();
+      out[2 * c] = static_cast<float>(std::sin(phase) / 6.0);
+      out[2 * c + 1] = static_cast<float>(std::cos(phase) / 6.0);
+    }
+  }
+};
+
+struct Scene {
+  cv::Size size{160, 100};
+  Eigen::Matrix3d K;
+  Eigen::Vector2d o;  // the epipole (principal point: translation along the optical axis)
+  int dim = 48;
+  Scene() {
+    K << 150, 0, 79.5, 0, 150, 49.5, 0, 0, 1;
+    o = Eigen::Vector2d(K(0, 2), K(1, 2));
+  }
+  // Features of the whole map from `tex` at the points `map(p)` (p in full-size pixels).
+  template <class Map>
+  FeatureMap features(const Texture& tex, Map map) const {
+    FeatureMap f(size.width, size.height, dim);
+    for (int y = 0; y < size.height; ++y)
+      for (int x = 0; x < size.width; ++x) tex.at(map(Eigen::Vector2d(x, y)), f.at(x, y));
+    return f;
+  }
+  // A copy shrunk by kScale: level pixel (xl, yl) shows full-size point ((xl + 0.5) w / wl - 0.5,
+  // ...), and its feature is `tex` at `map` of that point.
+  template <class Map>
+  FeatureMap shrunk(const Texture& tex, Map map) const {
+    const int wl = static_cast<int>(std::lround(size.width / kScale));
+    const int hl = static_cast<int>(std::lround(size.height / kScale));
+    FeatureMap f(wl, hl, dim);
+    for (int y = 0; y < hl; ++y)
+      for (int x = 0; x < wl; ++x) {
+        const Eigen::Vector2d full((x + 0.5) * size.width / wl - 0.5,
+                                   (y + 0.5) * size.height / hl - 0.5);
+        tex.at(map(full), f.at(x, y));
+      }
+    return f;
+  }
+  cv::Mat mask() const {
+    cv::Mat m = cv::Mat::zeros(size, CV_8U);
+    m(cv::Rect(45, 28, 70, 44)).setTo(255);
+    // Away from the epipole the expansion of a label changes quickly enough to be resolved.
+    cv::circle(m, cv::Point(80, 50), 8, cv::Scalar(0), cv::FILLED);
+    return m;
+  }
+};
+
+// Share (%) of the search's pixels whose winner-take-all disparity is within 1.5 px of `truth`
+// (integer labels, and bilinear sampling of the shrunk copy shortens features between its grid
+// points, which pulls winners towards them).
+double shareRight(const CostVolume& costs, const EpipolarSearch& s, double truth_factor,
+                  const Eigen::Vector2d& o) {
+  SgmParams wta;
+  wta.subpixel = false;
+  const SgmResult r = selectWinners(rawCostsAsVolume(costs), s.mask, wta);
+  int n = 0, right = 0;
+  for (int y = 0; y < s.roi.height; ++y)
+    for (int x = 0; x < s.roi.width; ++x) {
+      if (!s.mask.at<uchar>(y, x)) continue;
+      ++n;
+      const double truth = truth_factor * (Eigen::Vector2d(x + s.roi.x, y + s.roi.y) - o).norm();
+      const float l = r.subpixel.at<float>(y, x);
+      right += l >= 0 && std::abs(s.disparity(x, y, l) - truth) <= 1.5;
+    }
+  return 100.0 * right / std::max(n, 1);
+}
+
+EpipolarSearch search(const Scene& sc, double tz, float lo, float hi) {
+  const Eigen::Matrix3d F =
+      fundamentalFromMotion(sc.K, Eigen::Matrix3d::Identity(), Eigen::Vector3d(0, 0, tz));
+  const cv::Mat m = sc.mask();
+  const EpipolarLineField field(F, sc.size, sc.K, m);
+  const cv::Rect roi = cv::boundingRect(m);
+  std::vector<float> steps;
+  for (float d = lo; d <= hi; d += 1.f) steps.push_back(d);
+  EpipolarSearch s = makeEpipolarSearch(field, roi, m(roi), steps, false);
+  EXPECT_TRUE(s.has_epipole);
+  return s;
+}
+
+}  // namespace
+
+TEST(EpipolarCostVolume, ExpansionReadsTheShrunkCopyOfImageB) {
+  const Scene sc;
+  const Texture a(sc.dim, 1), unrelated(sc.dim, 2);
+  // Image B is image A magnified by kScale about o: B's point X shows A's o + (X - o) / kScale.
+  const auto b_to_a = [&](const Eigen::Vector2d& X) -> Eigen::Vector2d {
+    return sc.o + (X - sc.o) / kScale;
+  };
+  const FeatureMap fa = sc.features(a, [](const Eigen::Vector2d& p) { return p; });
+  // B's full-size features come from another texture (the magnified patches no longer look
+  // alike); only the shrunk copy shows A's texture.
+  const FeatureMap fb = sc.features(unrelated, [](const Eigen::Vector2d& p) { return p; });
+  const FeatureMap fb_small = sc.shrunk(a, b_to_a);
+  const EpipolarSearch s = search(sc, -1.0, 0.f, 20.f);  // towards the scene: expansion
+  // The label at pixel p of disparity d magnifies by (|p - o| + d) / |p - o|.
+  const cv::Point p(s.roi.x + 5, s.roi.y + 5);
+  const double r = (Eigen::Vector2d(p.x, p.y) - sc.o).norm();
+  EXPECT_NEAR(s.expansion(5, 5, 10.f), (r + 10.0) / r, 0.02);
+  EpipolarCostOptions o;
+  o.aggregation_iterations = 0;
+  const double with = shareRight(buildEpipolarCostVolume(fa, fb, s, o, {}, {{kScale, &fb_small}}),
+                                 s, kScale - 1.0, sc.o);
+  const double without = shareRight(buildEpipolarCostVolume(fa, fb, s, o), s, kScale - 1.0, sc.o);
+  EXPECT_GT(with, 95.0);
+  EXPECT_LT(without, 30.0);
+}
+
+TEST(EpipolarCostVolume, ContractionReadsTheShrunkCopyOfImageA) {
+  const Scene sc;
+  const Texture b(sc.dim, 3), unrelated(sc.dim, 4);
+  // Image B is image A shrunk by kScale about o: A's point P shows B's o + (P - o) / kScale.
+  const auto a_to_b = [&](const Eigen::Vector2d& P) -> Eigen::Vector2d {
+    return sc.o + (P - sc.o) / kScale;
+  };
+  const FeatureMap fb = sc.features(b, [](const Eigen::Vector2d& p) { return p; });
+  const FeatureMap fa = sc.features(unrelated, [](const Eigen::Vector2d& p) { return p; });
+  const FeatureMap fa_small = sc.shrunk(b, a_to_b);
+  const EpipolarSearch s = search(sc, 1.0, -20.f, 0.f);  // away from the scene: contraction
+  EpipolarCostOptions o;
+  o.aggregation_iterations = 0;
+  const double truth = 1.0 / kScale - 1.0;
+  const double with =
+      shareRight(buildEpipolarCostVolume(fa, fb, s, o, {{kScale, &fa_small}}, {}), s, truth, sc.o);
+  const double without = shareRight(buildEpipolarCostVolume(fa, fb, s, o), s, truth, sc.o);
+  EXPECT_GT(with, 95.0);
+  EXPECT_LT(without, 30.0);
+}
+
+TEST(EpipolarCostVolume, RejectsBadScaledFeatures) {
+  const Scene sc;
+  const Texture a(sc.dim, 1);
+  const FeatureMap fa = sc.features(a, [](const Eigen::Vector2d& p) { return p; });
+  const EpipolarSearch s = search(sc, -1.0, 0.f, 5.f);
+  FeatureMap wrong_dim(10, 10, 3);
+  EXPECT_THROW(buildEpipolarCostVolume(fa, fa, s, {}, {}, {{kScale, &wrong_dim}}), Error);
+  EXPECT_THROW(buildEpipolarCostVolume(fa, fa, s, {}, {}, {{0.8, &fa}}), Error);
+  EXPECT_THROW(buildEpipolarCostVolume(fa, fa, s, {}, {}, {{kScale, nullptr}}), Error);
+}
+
+}  // namespace semantic_flow
