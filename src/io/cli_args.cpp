@@ -1,6 +1,7 @@
 #include "semantic_flow/io/cli_args.h"
 
 #include <cerrno>
+#include <cstdio>
 #include <cstdlib>
 #include <iostream>
 #include <limits>
@@ -172,6 +173,14 @@ int runTool(const char* name, int (*body)(int, char**), int argc, char** argv) {
     std::cerr << name << ": " << e.what() << "\n";
     return 1;
   }
+}
+
+cv::Size parseImageSize(const std::string& text) {
+  int w = 0, h = 0;
+  char x = 0, extra = 0;
+  if (std::sscanf(text.c_str(), "%d%c%d%c", &w, &x, &h, &extra) != 3 || (x != 'x' && x != 'X'))
+    throw Error("--size must look like 1242x375, got '" + text + "'");
+  return cv::Size(w, h);
 }
 
 }  // namespace semantic_flow

@@ -27,14 +27,6 @@ namespace sf = semantic_flow;
 
 namespace {
 
-cv::Size parseSize(const std::string& text) {
-  int w = 0, h = 0;
-  char x = 0, extra = 0;
-  if (std::sscanf(text.c_str(), "%d%c%d%c", &w, &x, &h, &extra) != 3 || (x != 'x' && x != 'X'))
-    throw sf::Error("--size must look like 1242x375, got '" + text + "'");
-  return cv::Size(w, h);
-}
-
 unsigned long long parseSeed(const std::string& text) {
   // std::stoull would accept "-3" (wrapping around) and "12abc" (stopping early).
   if (text.empty() || text.size() > 19 || text.find_first_not_of("0123456789") != std::string::npos)
@@ -53,7 +45,7 @@ std::unique_ptr<sf::FrameSource> openSource(const sf::CliArgs& args,
       throw sf::Error("--layout and --camera are for --input folders");
     }
     return sf::makeSyntheticDrive(parseSeed(args.get("synthetic")), args.getInt("frames"),
-                                  parseSize(args.get("size")), source_options);
+                                  sf::parseImageSize(args.get("size")), source_options);
   }
   if (args.has("frames") || args.has("size")) {
     throw sf::Error("--frames and --size are for --synthetic (use --start / --count to cut)");

@@ -28,10 +28,8 @@ namespace sf = semantic_flow;
 namespace {
 
 cv::Size parseSize(const std::string& text) {
-  int w = 0, h = 0;
-  char x = 0, extra = 0;
-  if (std::sscanf(text.c_str(), "%d%c%d%c", &w, &x, &h, &extra) != 3 || (x != 'x' && x != 'X'))
-    throw sf::Error("--size must look like 1242x375, got '" + text + "'");
+  const cv::Size size = sf::parseImageSize(text);
+  const int w = size.width, h = size.height;
   if (w < 32 || h < 16 || w > 8192 || h > 8192)
     throw sf::Error("--size " + text + " is outside 32x16 .. 8192x8192");
   return cv::Size(w, h);

@@ -13,6 +13,8 @@
 #include <string>
 #include <vector>
 
+#include <opencv2/core/types.hpp>
+
 namespace semantic_flow {
 
 class CliArgs {
@@ -67,5 +69,9 @@ class CliArgs {
 // A tool's main(): runs `body` and turns any exception into "name: message" on stderr and exit
 // code 1, so every sf_* tool fails the same clear way.
 int runTool(const char* name, int (*body)(int, char**), int argc, char** argv);
+
+// An image size written WxH (e.g. "1242x375") as the --size option of the tools; throws
+// semantic_flow::Error on anything else. Range checks are the caller's (they differ per tool).
+cv::Size parseImageSize(const std::string& text);
 
 }  // namespace semantic_flow
