@@ -141,7 +141,7 @@ sf_tool(sf_train matcher)
 sf_tool(sf_match_bench matcher eval)
 sf_tool(sf_background_bench background eval io)
 sf_tool(sf_run pipeline eval)
-sf_tool(sf_object_bench pipeline eval io geometry)
+sf_tool(sf_object_bench pipeline eval io geometry sgm matcher)
 
 # ---------------------------------------------------------------- unit tests (gtest, no ROS)
 # test/unit/test_<stage>_<what>.cpp links sf_<stage> (and what it builds on).

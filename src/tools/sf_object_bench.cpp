@@ -18,23 +18,30 @@
 #include <cstdio>
 #include <fstream>
 #include <map>
+#include <memory>
 #include <string>
 #include <utility>
 #include <vector>
 
 #include <nlohmann/json.hpp>
 #include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
 
 #include "semantic_flow/error.h"
 #include "semantic_flow/eval/flow_metrics.h"
 #include "semantic_flow/geometry/epipolar.h"
+#include "semantic_flow/geometry/epipolar_lines.h"
 #include "semantic_flow/io/calib_io.h"
 #include "semantic_flow/io/cli_args.h"
 #include "semantic_flow/io/flow_io.h"
 #include "semantic_flow/io/kitti_layout.h"
 #include "semantic_flow/io/mask_io.h"
+#include "semantic_flow/matcher/census_descriptor.h"
+#include "semantic_flow/matcher/feature_extractor.h"
 #include "semantic_flow/pipeline/flow_pipeline.h"
 #include "semantic_flow/pipeline/pipeline_config.h"
+#include "semantic_flow/sgm/epipolar_cost_volume.h"
+#include "semantic_flow/sgm/object_flow.h"
 
 namespace sf = semantic_flow;
 
@@ -46,6 +53,7 @@ struct TruthObject {
   int id = 0;
   bool parked = false;
   int pixels = 0;
+  Eigen::Matrix3d F = Eigen::Matrix3d::Zero();  // ground truth, input resolution
 };
 
 // motion/<id>.json: the objects' ids and states.
@@ -66,6 +74,9 @@ std::map<int, TruthObject> readTruthObjects(const std::string& path) {
     TruthObject t;
     t.id = o.at("instance_id").get<int>();
     t.parked = o.at("state").get<std::string>() == "parked";
+    const std::vector<double> F = o.at("F").get<std::vector<double>>();
+    if (F.size() != 9) throw sf::Error("'" + path + "': an object's F must have 9 entries");
+    for (int i = 0; i < 9; ++i) t.F(i / 3, i % 3) = F[i];
     out[t.id] = t;
   }
   return out;
@@ -309,13 +320,14 @@ void printSetting(const SettingResult& res, bool per_object) {
               res.erosion > 0 ? "eroded" : (res.erosion < 0 ? "dilated" : "ground-truth masks"));
   std::vector<Group> groups;
   for (const char* name : {"> 2000 px, moving", "> 2000 px, parked", "<= 2000 px, moving",
-                           "<= 2000 px, parked", "all"})
+                           "<= 2000 px, parked", "> 2000 px", "<= 2000 px", "all"})
     groups.emplace_back(name);
   std::map<std::string, int> reasons;
   std::vector<double> object_seconds;
   for (const ObjectScore& s : res.objects) {
     const int g = (s.truth.pixels > kBigObjectPx ? 0 : 2) + (s.truth.parked ? 1 : 0);
     groups[g].add(s);
+    groups[s.truth.pixels > kBigObjectPx ? 4 : 5].add(s);
     groups.back().add(s);
     if (s.status == "fallback") ++reasons[s.reason];
     if (s.status != "vanished") object_seconds.push_back(s.seconds);
@@ -356,6 +368,127 @@ void printSetting(const SettingResult& res, bool per_object) {
   }
 }
 
+// The matcher's ceiling for the object stage: SGM along the ground-truth epipolar lines of each
+// object > 2000 px, over the ground truth's disparity range (widened by the stage's margin), with
+// the plain and the scale-adaptive costs, no left-right check. Fl on every pixel of the object
+// with ground truth (an invalid SGM label counts as an outlier).
+struct OracleCounts {
+  FlCount plain, adaptive;
+};
+
+class Oracle {
+ public:
+  explicit Oracle(const sf::PipelineOptions& o) : o_(o) {
+    if (o.descriptor == sf::Descriptor::kNetwork) {
+      sf::FeatureExtractorOptions fo;
+      fo.precision = o.precision;
+      net_ = std::make_unique<sf::FeatureExtractor>(o.model_path, fo);
+    }
+    if (o.descriptor == sf::Descriptor::kCensus) o_.object.cost.cost_per_score = 256.f;
+  }
+
+  // Adds the pair's big objects to `moving` / `parked`; one line per object when `print`.
+  void score(const PairInput& in, OracleCounts& moving, OracleCounts& parked, bool print) const {
+    const double s = o_.processing_scale;
+    cv::Mat a1, a2, ids;
+    cv::resize(in.frames.image1, a1, cv::Size(), s, s, cv::INTER_AREA);
+    cv::resize(in.frames.image2, a2, cv::Size(), s, s, cv::INTER_AREA);
+    in.frames.instances1.convertTo(ids, CV_32S);
+    cv::resize(ids, ids, a1.size(), 0, 0, cv::INTER_NEAREST);
+    const sf::FeatureMap f1 = features(a1), f2 = features(a2);
+    std::vector<sf::FeatureMap> small1, small2;
+    for (double f : o_.object_scales) {
+      cv::Mat b1, b2;
+      cv::resize(a1, b1, cv::Size(), 1.0 / f, 1.0 / f, cv::INTER_AREA);
+      cv::resize(a2, b2, cv::Size(), 1.0 / f, 1.0 / f, cv::INTER_AREA);
+      small1.push_back(features(b1));
+      small2.push_back(features(b2));
+    }
+    std::vector<sf::ScaledFeatures> levels1, levels2;
+    for (size_t k = 0; k < o_.object_scales.size(); ++k) {
+      levels1.push_back({o_.object_scales[k], &small1[k]});
+      levels2.push_back({o_.object_scales[k], &small2[k]});
+    }
+    Eigen::Matrix3d K =
+        in.frames.intrinsics_known ? in.frames.K : sf::assumedIntrinsics(in.frames.image1.size());
+    K.row(0) *= s;
+    K.row(1) *= s;
+    const Eigen::DiagonalMatrix<double, 3> unscale(1 / s, 1 / s, 1.0);
+    for (const auto& [id, truth] : in.truth) {
+      if (truth.pixels <= kBigObjectPx || truth.F.norm() == 0) continue;
+      const cv::Mat mask = ids == id;
+      const sf::EpipolarLineField field(unscale * truth.F * unscale, a1.size(), K, mask);
+      // Ground-truth disparity (processing scale) and flow length (input) per pixel.
+      cv::Mat d_gt(a1.size(), CV_32F, cv::Scalar(NAN)), len_gt(a1.size(), CV_32F);
+      std::vector<float> ds;
+      for (int y = 0; y < mask.rows; ++y)
+        for (int x = 0; x < mask.cols; ++x) {
+          const int xi = std::min(in.occ.flow.cols - 1, static_cast<int>(std::lround(x / s)));
+          const int yi = std::min(in.occ.flow.rows - 1, static_cast<int>(std::lround(y / s)));
+          if (!mask.at<uchar>(y, x) || !in.occ.valid.at<uchar>(yi, xi)) continue;
+          const cv::Vec2f g = in.occ.flow.at<cv::Vec2f>(yi, xi);
+          const double d =
+              field.disparity(Eigen::Vector2d(x, y), Eigen::Vector2d(x + s * g[0], y + s * g[1]));
+          d_gt.at<float>(y, x) = static_cast<float>(d);
+          len_gt.at<float>(y, x) = std::hypot(g[0], g[1]);
+          ds.push_back(static_cast<float>(d));
+        }
+      if (ds.empty()) continue;
+      const auto [lo, hi] = std::minmax_element(ds.begin(), ds.end());
+      const float margin = o_.object.disparity_margin_px;
+      const cv::Rect roi = cv::boundingRect(mask);
+      const sf::EpipolarSearch search = sf::makeEpipolarSearch(
+          field, roi, mask(roi),
+          sf::disparitySteps(*lo - margin, *hi + margin, o_.object.max_labels), false);
+      auto fl = [&](const cv::Mat& labels) {
+        FlCount c;
+        for (int y = 0; y < roi.height; ++y)
+          for (int x = 0; x < roi.width; ++x) {
+            const float d = d_gt.at<float>(y + roi.y, x + roi.x);
+            if (!(d == d)) continue;
+            const float l = labels.at<float>(y, x);
+            if (!(l >= 0)) {
+              c.add(true);
+              continue;
+            }
+            // Both points lie on the same line: the end-point error is the disparity error.
+            const float err = static_cast<float>(std::abs(search.disparity(x, y, l) - d) / s);
+            c.add(err > 3.f && err > 0.05f * len_gt.at<float>(y + roi.y, x + roi.x));
+          }
+        return c;
+      };
+      const FlCount plain =
+          fl(sf::semiGlobalMatching(sf::buildEpipolarCostVolume(f1, f2, search, o_.object.cost),
+                                    search.mask, o_.object.sgm)
+                 .subpixel);
+      FlCount adaptive = plain;
+      if (!levels1.empty()) {
+        adaptive = fl(sf::semiGlobalMatching(sf::buildEpipolarCostVolume(
+                                                 f1, f2, search, o_.object.cost, levels1, levels2),
+                                             search.mask, o_.object.sgm)
+                          .subpixel);
+      }
+      OracleCounts& g = truth.parked ? parked : moving;
+      g.plain.add(plain);
+      g.adaptive.add(adaptive);
+      if (print) {
+        std::printf(
+            "oracle %s id %d (%s, %d px, %zu labels): Fl %.1f %% plain, %.1f %% "
+            "scale-adaptive\n",
+            in.files.id.c_str(), id, truth.parked ? "parked" : "moving", truth.pixels,
+            search.steps.size(), plain.fl(), adaptive.fl());
+      }
+    }
+  }
+
+ private:
+  sf::FeatureMap features(const cv::Mat& bgr) const {
+    return net_ ? net_->compute(bgr) : sf::censusDescriptor(bgr);
+  }
+  sf::PipelineOptions o_;
+  std::unique_ptr<sf::FeatureExtractor> net_;
+};
+
 int run(int argc, char** argv) {
   sf::CliArgs args("sf_object_bench",
                    "per-object flow figures (F error, semi-dense and dense Fl-fg, fallbacks, "
@@ -364,7 +497,10 @@ int run(int argc, char** argv) {
       .option("erosion", "LIST",
               "mask erosion settings in px, comma-separated (> 0 erodes, < 0 dilates)", false, "0")
       .option("count", "N", "use the first N pairs (0 = all)", false, "0")
-      .flag("per-object", "also print one line per object");
+      .flag("per-object", "also print one line per object")
+      .flag("oracle",
+            "also run SGM along the ground-truth epipolar lines of the objects > 2000 px (perfect "
+            "F and disparity range): the matcher's ceiling, plain and scale-adaptive costs");
   sf::addPipelineArguments(args);
   if (!args.parse(argc, argv)) return 0;
   if (args.has("mask-erosion")) throw sf::Error("use --erosion LIST instead of --mask-erosion");
@@ -376,6 +512,9 @@ int run(int argc, char** argv) {
   if (count > 0 && static_cast<size_t>(count) < pairs.size()) pairs.resize(count);
 
   sf::FlowPipeline pipeline(options);
+  std::unique_ptr<Oracle> oracle;
+  if (args.getFlag("oracle")) oracle = std::make_unique<Oracle>(options);
+  OracleCounts oracle_moving, oracle_parked;
   std::vector<SettingResult> results(erosions.size());
   for (size_t e = 0; e < erosions.size(); ++e) results[e].erosion = erosions[e];
   double gt_f_error_sum = 0;
@@ -402,6 +541,7 @@ int run(int argc, char** argv) {
         }
       }
     }
+    if (oracle) oracle->score(in, oracle_moving, oracle_parked, args.getFlag("per-object"));
     for (size_t e = 0; e < erosions.size(); ++e) {
       options.mask_erosion_px = erosions[e];
       pipeline.setOptions(options);
@@ -436,6 +576,22 @@ int run(int argc, char** argv) {
       "objects)\n",
       gt_f_objects ? gt_f_error_sum / gt_f_objects : NAN, gt_f_objects);
   for (const SettingResult& res : results) printSetting(res, args.getFlag("per-object"));
+  if (oracle) {
+    std::printf(
+        "\n== SGM along the ground-truth epipolar lines (objects > 2000 px, no LR check, "
+        "every pixel scored) ==\n| objects | pixels | Fl plain costs | Fl scale-adaptive "
+        "costs |\n|---|---|---|---|\n");
+    OracleCounts all = oracle_moving;
+    all.plain.add(oracle_parked.plain);
+    all.adaptive.add(oracle_parked.adaptive);
+    for (const auto& [name, c] :
+         {std::pair<const char*, const OracleCounts*>{"moving", &oracle_moving},
+          {"parked", &oracle_parked},
+          {"all", &all}}) {
+      std::printf("| %s | %lld | %.2f | %.2f |\n", name, c->plain.pixels, c->plain.fl(),
+                  c->adaptive.fl());
+    }
+  }
   return 0;
 }
 
