@@ -149,6 +149,9 @@ void FlowPipeline::setOptions(const PipelineOptions& options) {
   if (!(options.confident_fraction > 0 && options.confident_fraction <= 1)) {
     throw Error("FlowPipeline: confident_fraction must be in (0, 1]");
   }
+  if (!(options.object_min_threshold_input_px >= 0)) {
+    throw Error("FlowPipeline: object_min_threshold_input_px must be >= 0");
+  }
   for (double f : options.object_scales) {
     if (!(f > 1.0 && f < 8.0)) throw Error("FlowPipeline: object_scales must be in (1, 8)");
   }
@@ -263,6 +266,8 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
   auto t0 = Clock::now();
   AggregationOptions agg = options_.aggregation;
   ObjectFlowOptions object_opts = options_.object;
+  object_opts.fundamental.inlier_threshold_px = std::max(
+      object_opts.fundamental.inlier_threshold_px, options_.object_min_threshold_input_px * s);
   BackgroundFlowOptions background_opts = options_.background;
   if (options_.descriptor == Descriptor::kCensus) {
     // Census scores live in [-1, 1] (1 - 2 Hamming / n), not in the network's logit units:

@@ -81,6 +81,9 @@ void addPipelineArguments(CliArgs& args) {
               std::to_string(d.background.planes.superpixel_size))
       .option("extrapolation-samples", "N", "vz-ratio samples towards the epipole (paper: 50)",
               false, std::to_string(d.background.extrapolation_samples))
+      .option("object-min-threshold", "PX",
+              "objects' RANSAC threshold at least this many input-image pixels (0 = off)", false,
+              std::to_string(d.object_min_threshold_input_px))
       .option("object-scales", "LIST|none",
               "shrink factors of the scale-adaptive object costs, comma-separated (none = the "
               "paper's plain costs)",
@@ -125,6 +128,8 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   o.background.planes.superpixel_size = args.getInt("superpixel-size");
   o.background.extrapolation_samples = args.getInt("extrapolation-samples");
   o.object_scales = parseScales(args.get("object-scales"));
+  o.object_min_threshold_input_px = args.getDouble("object-min-threshold");
+  if (!(o.object_min_threshold_input_px >= 0)) throw Error("--object-min-threshold must be >= 0");
   if (o.topk.k < 1 || o.aggregation.window < 1 || o.aggregation.window % 2 == 0) {
     throw Error("--top-k must be >= 1 and --aggregation-window odd and >= 1");
   }

@@ -77,8 +77,8 @@ EpipolarFit scoreBackgroundF(const Eigen::Matrix3d& F, const std::vector<cv::Poi
 
 std::vector<float> rangeSteps(const std::vector<float>& disparities, const ObjectFlowOptions& o,
                               float* lo_out, float* hi_out) {
-  const float lo = percentile(disparities, 0.02) - o.disparity_margin_px;
-  const float hi = percentile(disparities, 0.98) + o.disparity_margin_px;
+  const float lo = percentile(disparities, o.disparity_percentile) - o.disparity_margin_px;
+  const float hi = percentile(disparities, 1.0 - o.disparity_percentile) + o.disparity_margin_px;
   *lo_out = lo;
   *hi_out = hi;
   return disparitySteps(lo, hi, o.max_labels);

@@ -55,6 +55,11 @@ struct PipelineOptions {
   // of both frames are also computed on copies shrunk by these factors when the pair has
   // instances. Empty = the plain costs.
   std::vector<double> object_scales = {1.15, 1.32, 1.52};
+  // The objects' RANSAC inlier threshold (object.fundamental, in processing pixels) is raised to
+  // at least this many pixels of the input images: measured with sf_object_bench, 2 input px is
+  // best at both half resolution (1 px there; 2 px there was worse) and full resolution (2 px
+  // there; 1 px let most near objects fail their fit). 0 = use object.fundamental as given.
+  double object_min_threshold_input_px = 2.0;
   BackgroundFlowOptions background;
   InterpolationOptions interpolation;
 };

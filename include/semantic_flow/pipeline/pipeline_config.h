@@ -13,7 +13,8 @@ std::string defaultModelPath();
 
 // Declares --model, --descriptor, --precision, --scale, --top-k, --aggregation-iterations,
 // --aggregation-window, --confident-fraction, --match-stride, --p1, --p2, --ransac-threshold,
-// --mask-erosion, --superpixel-size, --extrapolation-samples, --object-scales.
+// --mask-erosion, --superpixel-size, --extrapolation-samples, --object-scales,
+// --object-min-threshold.
 void addPipelineArguments(CliArgs& args);
 // Reads them back (defaults = the paper's). Throws semantic_flow::Error on bad values.
 PipelineOptions pipelineOptionsFromArguments(const CliArgs& args);

@@ -29,9 +29,11 @@ struct ObjectFlowOptions {
   FundamentalOptions fundamental;  // RANSAC 8-point (inlier threshold, iterations, ...)
   EpipolarCostOptions cost;        // aggregation 5x5 x 4, cost units
   SgmParams sgm;                   // P1 = 32, P2 = 256, paths
-  // Disparity range: the 2nd..98th percentile of the inlier matches' disparities, widened by
-  // this margin (pixels) on each side; at most max_labels labels (coarser steps beyond).
+  // Disparity range: the disparity_percentile..(1 - disparity_percentile) quantiles of the
+  // inlier matches' disparities, widened by disparity_margin_px on each side; at most
+  // max_labels labels (coarser steps beyond).
   float disparity_margin_px = 12.f;
+  double disparity_percentile = 0.05;
   int max_labels = 192;
   // Left-right check: round-trip tolerance in pixels.
   float lr_tolerance_px = 1.5f;
