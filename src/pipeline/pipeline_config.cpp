@@ -58,6 +58,9 @@ void addPipelineArguments(CliArgs& args) {
               defaultModelPath())
       .option("descriptor", "network|census", "matching features", false, "network")
       .option("precision", "fp32|bf16", "network precision", false, "bf16")
+      .option("cost-precision", "int8|fp32",
+              "scores of the epipolar SGM cost volumes (int8: VNNI dot products, ~1 unit off)",
+              false, "int8")
       .option("scale", "S", "processing scale of the input (1 = full resolution)", false,
               std::to_string(d.processing_scale))
       .option("top-k", "K", "candidates per pixel (paper: 30)", false, std::to_string(d.topk.k))
@@ -106,6 +109,11 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
     throw Error("--descriptor must be network or census (got '" + descriptor + "')");
   }
   o.precision = parseFeaturePrecision(args.get("precision"));
+  const std::string cost_precision = args.get("cost-precision");
+  if (cost_precision != "int8" && cost_precision != "fp32") {
+    throw Error("--cost-precision must be int8 or fp32 (got '" + cost_precision + "')");
+  }
+  o.object.cost.int8 = o.background.cost.int8 = cost_precision == "int8";
   o.processing_scale = args.getDouble("scale");
   o.topk.k = args.getInt("top-k");
   o.topk.coarse_k = std::max(o.topk.coarse_k, o.topk.k);

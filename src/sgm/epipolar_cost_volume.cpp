@@ -7,6 +7,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "semantic_flow/error.h"
+#include "semantic_flow/matcher/quantized_features.h"
 
 namespace semantic_flow {
 namespace {
@@ -47,6 +48,84 @@ bool sampleFeature(const FeatureMap& f, float x, float y, float* out) {
   const float *a = f.at(x0, y0), *b = f.at(x1, y0), *c = f.at(x0, y1), *d = f.at(x1, y1);
   for (int i = 0; i < f.dim; ++i) out[i] = w00 * a[i] + w10 * b[i] + w01 * c[i] + w11 * d[i];
   return true;
+}
+
+// Integer-pixel neighbours and weights of a bilinear sample at (x, y) of a w x h map, clamped
+// as bilinearScore does; false outside the map.
+struct Bilinear {
+  int x0, y0, x1, y1;
+  float w00, w10, w01, w11;
+};
+bool bilinearAt(float x, float y, int w, int h, Bilinear* b) {
+  if (!(x >= 0.f && y >= 0.f && x <= w - 1 && y <= h - 1)) return false;
+  b->x0 = std::min(static_cast<int>(x), std::max(0, w - 2));
+  b->y0 = std::min(static_cast<int>(y), std::max(0, h - 2));
+  b->x1 = std::min(b->x0 + 1, w - 1);
+  b->y1 = std::min(b->y0 + 1, h - 1);
+  const float ax = x - b->x0, ay = y - b->y0;
+  b->w00 = (1 - ax) * (1 - ay);
+  b->w10 = ax * (1 - ay);
+  b->w01 = (1 - ax) * ay;
+  b->w11 = ax * ay;
+  return true;
+}
+
+// The int8 form of bilinearScore: `a` is image A's quantised (u8) vector, `qb` image B's map
+// (covering every position the search reaches); the four integer dot products are exact, the
+// result is in the same units as the fp32 score.
+float bilinearScoreInt8(const uint8_t* a, const detail::QuantizedMap& qb, float score_scale,
+                        float x, float y, int w, int h) {
+  Bilinear b;
+  if (!bilinearAt(x, y, w, h, &b)) return std::numeric_limits<float>::quiet_NaN();
+  if (!qb.invalid.empty() &&
+      ((b.w00 > 0 && !qb.valid(b.x0, b.y0)) || (b.w10 > 0 && !qb.valid(b.x1, b.y0)) ||
+       (b.w01 > 0 && !qb.valid(b.x0, b.y1)) || (b.w11 > 0 && !qb.valid(b.x1, b.y1)))) {
+    return std::numeric_limits<float>::quiet_NaN();  // as the fp32 dot with a NaN feature
+  }
+  const uint8_t* as[4] = {a, a, a, a};
+  const uint8_t* bs[4] = {qb.at(b.x0, b.y0), qb.at(b.x1, b.y0), qb.at(b.x0, b.y1),
+                          qb.at(b.x1, b.y1)};
+  int32_t d[4];
+  detail::dotU8S8x4(as, bs, qb.stride, d);
+  d[0] -= qb.offsetSum(b.x0, b.y0);
+  d[1] -= qb.offsetSum(b.x1, b.y0);
+  d[2] -= qb.offsetSum(b.x0, b.y1);
+  d[3] -= qb.offsetSum(b.x1, b.y1);
+  return score_scale * (b.w00 * d[0] + b.w10 * d[1] + b.w01 * d[2] + b.w11 * d[3]);
+}
+
+// The part of image B (w x h) that the labels of `search` can reach: a pixel's positions lie on
+// a straight segment between its smallest and its largest step, so the box of those ends over
+// all pixels (plus the bilinear neighbours) covers every label.
+cv::Rect reachableRegion(const EpipolarSearch& search, int w, int h) {
+  const auto [smin, smax] = std::minmax_element(search.steps.begin(), search.steps.end());
+  float xmin = std::numeric_limits<float>::max(), ymin = xmin;
+  float xmax = std::numeric_limits<float>::lowest(), ymax = xmax;
+  for (int y = 0; y < search.roi.height; ++y) {
+    const uchar* m = search.mask.ptr<uchar>(y);
+    for (int x = 0; x < search.roi.width; ++x) {
+      if (!m[x]) continue;
+      const cv::Vec2f q = search.origin.at<cv::Vec2f>(y, x),
+                      dir = search.direction.at<cv::Vec2f>(y, x);
+      const float scale = search.scale.empty() ? 1.f : search.scale.at<float>(y, x);
+      for (const float step : {*smin, *smax}) {
+        const float px = q[0] + scale * step * dir[0], py = q[1] + scale * step * dir[1];
+        xmin = std::min(xmin, px);
+        xmax = std::max(xmax, px);
+        ymin = std::min(ymin, py);
+        ymax = std::max(ymax, py);
+      }
+    }
+  }
+  if (!(xmin <= xmax && ymin <= ymax)) return cv::Rect();
+  const auto clampTo = [](float v, int size) {
+    return static_cast<int>(std::clamp(std::floor(v), 0.f, static_cast<float>(size)));
+  };
+  // One pixel of margin on each side: the neighbour clamping at the map's last row / column
+  // can step back by one, and rounding can put a position a hair outside the box.
+  const int x0 = clampTo(xmin - 1.f, w), y0 = clampTo(ymin - 1.f, h);
+  const int x1 = clampTo(xmax + 2.f, w), y1 = clampTo(ymax + 2.f, h);
+  return cv::Rect(x0, y0, x1 - x0, y1 - y0);
 }
 
 // The shrunk-copy features of one image (its full-size map is passed separately).
@@ -108,6 +187,158 @@ void aggregateSlice(cv::Mat& slice, const cv::Mat& mask, int iterations, int win
   values.copyTo(slice, valid);
 }
 
+// fp32 scores of every label into `slices` (NaN where a label leaves image B), with the
+// scale-adaptive levels when there are any.
+void scoreFloat(const FeatureMap& fa, const FeatureMap& fb, const EpipolarSearch& search,
+                const Pyramid& pa, const Pyramid& pb, std::vector<cv::Mat>& slices) {
+  const cv::Rect& roi = search.roi;
+  const int n = search.labels();
+  const bool adaptive = !pa.levels.empty() || !pb.levels.empty();
+  cv::parallel_for_(cv::Range(0, roi.height), [&](const cv::Range& r) {
+    // Per pixel: image A's feature at each of its levels, sampled when first needed.
+    std::vector<float> a_level(pa.levels.size() * fa.dim);
+    std::vector<int8_t> a_state(pa.levels.size());  // 0 unknown, 1 sampled, -1 outside
+    for (int y = r.start; y < r.end; ++y) {
+      const uchar* m = search.mask.ptr<uchar>(y);
+      for (int x = 0; x < roi.width; ++x) {
+        if (!m[x]) continue;
+        const float* f = fa.at(x + roi.x, y + roi.y);
+        std::fill(a_state.begin(), a_state.end(), 0);
+        for (int k = 0; k < n; ++k) {
+          const cv::Point2f pos = search.position(x, y, static_cast<float>(k));
+          float score = std::nanf("");
+          const float log_e =
+              adaptive ? std::log(std::max(search.expansion(x, y, static_cast<float>(k)), 1e-3f))
+                       : 0.f;
+          const int lb = log_e > 0 ? pb.nearest(log_e) : -1;
+          const int la = log_e < 0 ? pa.nearest(-log_e) : -1;
+          if (lb >= 0) {
+            const cv::Point2f q = pb.toLevel(lb, pos);
+            score = bilinearScore(f, *pb.levels[lb].features, q.x, q.y);
+          } else if (la >= 0) {
+            float* fl = a_level.data() + static_cast<size_t>(la) * fa.dim;
+            if (a_state[la] == 0) {
+              const cv::Point2f q = pa.toLevel(
+                  la, cv::Point2f(static_cast<float>(x + roi.x), static_cast<float>(y + roi.y)));
+              a_state[la] = sampleFeature(*pa.levels[la].features, q.x, q.y, fl) ? 1 : -1;
+            }
+            // A's patch shrunk to B's size against B's full-size feature.
+            if (a_state[la] > 0) score = bilinearScore(fl, fb, pos.x, pos.y);
+          } else {
+            score = bilinearScore(f, fb, pos.x, pos.y);
+          }
+          // An infinite feature would otherwise spread through the aggregation window.
+          slices[k].at<float>(y, x) = std::isfinite(score) ? score : std::nanf("");
+        }
+      }
+    }
+  });
+}
+
+// A full-size box on a level's grid, one pixel of margin, clipped to the level map.
+cv::Rect boxOnLevel(const Pyramid& p, int level, const cv::Rect& box) {
+  const FeatureMap& f = *p.levels[level].features;
+  const cv::Point2f lo =
+      p.toLevel(level, cv::Point2f(static_cast<float>(box.x), static_cast<float>(box.y)));
+  const cv::Point2f hi =
+      p.toLevel(level, cv::Point2f(static_cast<float>(box.br().x), static_cast<float>(box.br().y)));
+  const int x0 = std::max(0, static_cast<int>(std::floor(lo.x)) - 1);
+  const int y0 = std::max(0, static_cast<int>(std::floor(lo.y)) - 1);
+  const int x1 = std::min(f.width, static_cast<int>(std::ceil(hi.x)) + 2);
+  const int y1 = std::min(f.height, static_cast<int>(std::ceil(hi.y)) + 2);
+  return x1 > x0 && y1 > y0 ? cv::Rect(x0, y0, x1 - x0, y1 - y0) : cv::Rect();
+}
+
+// One fp32 vector as the u8 operand of the int8 dot (its own scale), padded to `stride`;
+// returns the scale, or 0 for a vector with a non-finite value.
+float quantizeVector(const float* f, int dim, int stride, uint8_t* out) {
+  float m = 0.f;
+  for (int c = 0; c < dim; ++c) {
+    if (!std::isfinite(f[c])) return 0.f;
+    m = std::max(m, std::fabs(f[c]));
+  }
+  const float scale = m > 0.f ? m / 127.f : 1.f, inv = 1.f / scale;
+  for (int c = 0; c < dim; ++c) out[c] = static_cast<uint8_t>(cvRound(f[c] * inv) + 128);
+  std::fill(out + dim, out + stride, uint8_t{128});
+  return scale;
+}
+
+// The same scores as scoreFloat from int8 copies (quantized_features.h): A's roi and the parts
+// of B (and of B's levels) the labels reach, quantised once per call; A's level features,
+// sampled per pixel, are quantised per vector. 3-4x faster than scoreFloat; costs differ by
+// about one SGM unit (test_sgm_cost_volume).
+void scoreInt8(const FeatureMap& fa, const FeatureMap& fb, const EpipolarSearch& search,
+               const Pyramid& pa, const Pyramid& pb, std::vector<cv::Mat>& slices) {
+  const cv::Rect& roi = search.roi;
+  const int n = search.labels();
+  const bool adaptive = !pa.levels.empty() || !pb.levels.empty();
+  const cv::Rect reach = reachableRegion(search, fb.width, fb.height);
+  if (reach.empty()) return;  // every label of every pixel leaves image B: all NaN
+  constexpr auto kMark = detail::NonFinite::kMarkInvalid;
+  const detail::QuantizedMap qa = detail::quantize(fa, true, roi, kMark);
+  const detail::QuantizedMap qb = detail::quantize(fb, false, reach, kMark);
+  std::vector<detail::QuantizedMap> qb_levels;
+  for (size_t i = 0; i < pb.levels.size(); ++i) {
+    const int l = static_cast<int>(i);
+    qb_levels.push_back(
+        detail::quantize(*pb.levels[i].features, false, boxOnLevel(pb, l, reach), kMark));
+  }
+  cv::parallel_for_(cv::Range(0, roi.height), [&](const cv::Range& r) {
+    // Per pixel: image A's quantised feature at each of its levels, sampled when first needed.
+    std::vector<float> a_float(fa.dim);
+    std::vector<uint8_t> a_level(pa.levels.size() * qa.stride);
+    std::vector<float> a_scale(pa.levels.size());
+    std::vector<int8_t> a_state(pa.levels.size());  // 0 unknown, 1 sampled, -1 outside
+    for (int y = r.start; y < r.end; ++y) {
+      const uchar* m = search.mask.ptr<uchar>(y);
+      for (int x = 0; x < roi.width; ++x) {
+        if (!m[x] || !qa.valid(x + roi.x, y + roi.y)) continue;  // NaN scores, as in fp32
+        const uint8_t* a = qa.at(x + roi.x, y + roi.y);
+        std::fill(a_state.begin(), a_state.end(), 0);
+        for (int k = 0; k < n; ++k) {
+          const cv::Point2f pos = search.position(x, y, static_cast<float>(k));
+          float score = std::nanf("");
+          const float log_e =
+              adaptive ? std::log(std::max(search.expansion(x, y, static_cast<float>(k)), 1e-3f))
+                       : 0.f;
+          const int lb = log_e > 0 ? pb.nearest(log_e) : -1;
+          const int la = log_e < 0 ? pa.nearest(-log_e) : -1;
+          if (lb >= 0) {
+            const cv::Point2f q = pb.toLevel(lb, pos);
+            const FeatureMap& level = *pb.levels[lb].features;
+            const detail::QuantizedMap& ql = qb_levels[lb];
+            if (!ql.data.empty()) {
+              score = bilinearScoreInt8(a, ql, qa.scale * ql.scale, q.x, q.y, level.width,
+                                        level.height);
+            }
+          } else if (la >= 0) {
+            uint8_t* al = a_level.data() + static_cast<size_t>(la) * qa.stride;
+            if (a_state[la] == 0) {
+              const cv::Point2f q = pa.toLevel(
+                  la, cv::Point2f(static_cast<float>(x + roi.x), static_cast<float>(y + roi.y)));
+              a_state[la] =
+                  sampleFeature(*pa.levels[la].features, q.x, q.y, a_float.data()) ? 1 : -1;
+              if (a_state[la] > 0) {
+                a_scale[la] = quantizeVector(a_float.data(), fa.dim, qa.stride, al);
+                if (a_scale[la] == 0.f) a_state[la] = -1;
+              }
+            }
+            // A's patch shrunk to B's size against B's full-size feature.
+            if (a_state[la] > 0) {
+              score = bilinearScoreInt8(al, qb, a_scale[la] * qb.scale, pos.x, pos.y, fb.width,
+                                        fb.height);
+            }
+          } else {
+            score =
+                bilinearScoreInt8(a, qb, qa.scale * qb.scale, pos.x, pos.y, fb.width, fb.height);
+          }
+          slices[k].at<float>(y, x) = score;
+        }
+      }
+    }
+  });
+}
+
 }  // namespace
 
 float EpipolarSearch::disparity(int x, int y, float label) const {
@@ -129,9 +360,11 @@ cv::Point2f EpipolarSearch::position(int x, int y, float label) const {
 float EpipolarSearch::expansion(int x, int y, float label) const {
   if (!has_epipole) return 1.f;
   const cv::Vec2f q = origin.at<cv::Vec2f>(y, x);
-  const float from = std::hypot(q[0] - epipole.x, q[1] - epipole.y);
+  const float fx = q[0] - epipole.x, fy = q[1] - epipole.y;
+  const float from = std::sqrt(fx * fx + fy * fy);
   const cv::Point2f p = position(x, y, label);
-  const float to = std::hypot(p.x - epipole.x, p.y - epipole.y);
+  const float tx = p.x - epipole.x, ty = p.y - epipole.y;
+  const float to = std::sqrt(tx * tx + ty * ty);  // not hypot: 2x per label in the costs
   return from > 1e-3f ? to / from : 1.f;
 }
 
@@ -191,49 +424,16 @@ CostVolume buildEpipolarCostVolume(const FeatureMap& fa, const FeatureMap& fb,
   std::vector<cv::Mat> slices(n);
   for (auto& s : slices) s = cv::Mat(roi.size(), CV_32F, cv::Scalar(std::nanf("")));
   const Pyramid pa(fa, levels_a), pb(fb, levels_b);
-  const bool adaptive = !pa.levels.empty() || !pb.levels.empty();
-  cv::parallel_for_(cv::Range(0, roi.height), [&](const cv::Range& r) {
-    // Per pixel: image A's feature at each of its levels, sampled when first needed.
-    std::vector<float> a_level(pa.levels.size() * fa.dim);
-    std::vector<int8_t> a_state(pa.levels.size());  // 0 unknown, 1 sampled, -1 outside
-    for (int y = r.start; y < r.end; ++y) {
-      const uchar* m = search.mask.ptr<uchar>(y);
-      for (int x = 0; x < roi.width; ++x) {
-        if (!m[x]) continue;
-        const float* f = fa.at(x + roi.x, y + roi.y);
-        std::fill(a_state.begin(), a_state.end(), 0);
-        for (int k = 0; k < n; ++k) {
-          const cv::Point2f pos = search.position(x, y, static_cast<float>(k));
-          float score = std::nanf("");
-          const float log_e =
-              adaptive ? std::log(std::max(search.expansion(x, y, static_cast<float>(k)), 1e-3f))
-                       : 0.f;
-          const int lb = log_e > 0 ? pb.nearest(log_e) : -1;
-          const int la = log_e < 0 ? pa.nearest(-log_e) : -1;
-          if (lb >= 0) {
-            const cv::Point2f q = pb.toLevel(lb, pos);
-            score = bilinearScore(f, *pb.levels[lb].features, q.x, q.y);
-          } else if (la >= 0) {
-            float* fl = a_level.data() + static_cast<size_t>(la) * fa.dim;
-            if (a_state[la] == 0) {
-              const cv::Point2f q = pa.toLevel(
-                  la, cv::Point2f(static_cast<float>(x + roi.x), static_cast<float>(y + roi.y)));
-              a_state[la] = sampleFeature(*pa.levels[la].features, q.x, q.y, fl) ? 1 : -1;
-            }
-            // A's patch shrunk to B's size against B's full-size feature.
-            if (a_state[la] > 0) score = bilinearScore(fl, fb, pos.x, pos.y);
-          } else {
-            score = bilinearScore(f, fb, pos.x, pos.y);
-          }
-          slices[k].at<float>(y, x) = score;
-        }
-      }
-    }
-  });
+  if (o.int8) {
+    scoreInt8(fa, fb, search, pa, pb, slices);
+  } else {
+    scoreFloat(fa, fb, search, pa, pb, slices);
+  }
   cv::parallel_for_(cv::Range(0, n), [&](const cv::Range& r) {
     for (int k = r.start; k < r.end; ++k)
       aggregateSlice(slices[k], search.mask, o.aggregation_iterations, o.aggregation_window);
   });
+
   CostVolume costs(roi.height, roi.width, n);
   costs.fill(static_cast<int16_t>(std::min(o.out_of_view_cost, o.max_cost)));
   cv::parallel_for_(cv::Range(0, roi.height), [&](const cv::Range& r) {

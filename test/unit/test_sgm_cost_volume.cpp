@@ -4,6 +4,7 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <limits>
 #include <random>
 #include <vector>
 
@@ -171,6 +172,119 @@ TEST(EpipolarCostVolume, RejectsBadScaledFeatures) {
   EXPECT_THROW(buildEpipolarCostVolume(fa, fa, s, {}, {}, {{kScale, &wrong_dim}}), Error);
   EXPECT_THROW(buildEpipolarCostVolume(fa, fa, s, {}, {}, {{0.8, &fa}}), Error);
   EXPECT_THROW(buildEpipolarCostVolume(fa, fa, s, {}, {}, {{kScale, nullptr}}), Error);
+}
+
+// The int8 scores (the default) against the fp32 ones on the same search, labels leaving image
+// B included: quantisation moves a cost by at most one unit, and out-of-view labels agree.
+TEST(EpipolarCostVolume, Int8CostsMatchFloatCosts) {
+  const Scene sc;
+  const Texture tex(sc.dim, 7);
+  const FeatureMap fa = sc.features(tex, [](const Eigen::Vector2d& p) { return p; });
+  const FeatureMap fb = sc.features(
+      tex, [&](const Eigen::Vector2d& p) { return Eigen::Vector2d(sc.o + (p - sc.o) / kScale); });
+  // Up to 60 px along the lines: the outer labels of the roi's corners leave the 160x100 image.
+  const EpipolarSearch s = search(sc, -0.2, -5.f, 60.f);
+  EpipolarCostOptions exact;
+  exact.int8 = false;
+  const CostVolume c8 = buildEpipolarCostVolume(fa, fb, s);
+  const CostVolume c32 = buildEpipolarCostVolume(fa, fb, s, exact);
+  int compared = 0, differ = 0, worst = 0, out_of_view = 0;
+  for (int y = 0; y < s.roi.height; ++y)
+    for (int x = 0; x < s.roi.width; ++x) {
+      if (!s.mask.at<uchar>(y, x)) continue;
+      for (int k = 0; k < s.labels(); ++k) {
+        const int d = std::abs(c8.at(y, x)[k] - c32.at(y, x)[k]);
+        worst = std::max(worst, d);
+        differ += d > 0;
+        ++compared;
+        const cv::Point2f p = s.position(x, y, static_cast<float>(k));
+        out_of_view += p.x < 0 || p.y < 0 || p.x > sc.size.width - 1 || p.y > sc.size.height - 1;
+      }
+    }
+  EXPECT_GT(out_of_view, 1000);  // the test reaches the border of image B
+  EXPECT_LE(worst, 1);
+  EXPECT_LT(differ, compared / 10);
+}
+
+// A search whose labels reach only a corner of image B quantises only that part of it, and
+// still scores every label (the region must cover the bilinear neighbours at the map's edge).
+TEST(EpipolarCostVolume, Int8CostsAtTheImageCorner) {
+  const Scene sc;
+  const Texture tex(sc.dim, 9);
+  const FeatureMap fa = sc.features(tex, [](const Eigen::Vector2d& p) { return p; });
+  const FeatureMap fb = sc.features(
+      tex, [](const Eigen::Vector2d& p) { return Eigen::Vector2d(p.x() - 3.0, p.y()); });
+  cv::Mat m = cv::Mat::zeros(sc.size, CV_8U);
+  m(cv::Rect(sc.size.width - 12, sc.size.height - 10, 12, 10)).setTo(255);
+  // Horizontal lines: F of a sideways translation; labels 0..6 px to the right.
+  const Eigen::Matrix3d F =
+      fundamentalFromMotion(sc.K, Eigen::Matrix3d::Identity(), Eigen::Vector3d(-1, 0, 0));
+  const EpipolarLineField field(F, sc.size, sc.K, m);
+  const cv::Rect roi = cv::boundingRect(m);
+  EpipolarSearch s = makeEpipolarSearch(field, roi, m(roi), {0, 1, 2, 3, 4, 5, 6}, false);
+  EpipolarCostOptions exact;
+  exact.int8 = false;
+  const CostVolume c8 = buildEpipolarCostVolume(fa, fb, s);
+  const CostVolume c32 = buildEpipolarCostVolume(fa, fb, s, exact);
+  int worst = 0;
+  for (int y = 0; y < roi.height; ++y)
+    for (int x = 0; x < roi.width; ++x)
+      for (int k = 0; k < s.labels(); ++k)
+        worst = std::max(worst, std::abs(c8.at(y, x)[k] - c32.at(y, x)[k]));
+  EXPECT_LE(worst, 1);
+}
+
+// The int8 path with scale-adaptive levels of both images (expanding and contracting labels
+// in one search) against the fp32 path.
+TEST(EpipolarCostVolume, Int8CostsMatchFloatCostsWithLevels) {
+  const Scene sc;
+  const Texture tex(sc.dim, 11);
+  const auto same = [](const Eigen::Vector2d& p) { return p; };
+  const FeatureMap fa = sc.features(tex, same), fb = sc.features(tex, same);
+  const FeatureMap fa_small = sc.shrunk(tex, same), fb_small = sc.shrunk(tex, same);
+  const EpipolarSearch s = search(sc, -0.5, -15.f, 15.f);  // labels on both sides of 0
+  EpipolarCostOptions exact;
+  exact.int8 = false;
+  const std::vector<ScaledFeatures> la = {{kScale, &fa_small}}, lb = {{kScale, &fb_small}};
+  const CostVolume c8 = buildEpipolarCostVolume(fa, fb, s, EpipolarCostOptions(), la, lb);
+  const CostVolume c32 = buildEpipolarCostVolume(fa, fb, s, exact, la, lb);
+  int worst = 0, differ = 0, compared = 0;
+  for (int y = 0; y < s.roi.height; ++y)
+    for (int x = 0; x < s.roi.width; ++x) {
+      if (!s.mask.at<uchar>(y, x)) continue;
+      for (int k = 0; k < s.labels(); ++k) {
+        const int d = std::abs(c8.at(y, x)[k] - c32.at(y, x)[k]);
+        worst = std::max(worst, d);
+        differ += d > 0;
+        ++compared;
+      }
+    }
+  EXPECT_LE(worst, 1);
+  EXPECT_LT(differ, compared / 10);
+}
+
+// Non-finite features (rays that miss every surface in a synthetic test, a broken upstream
+// stage) give no evidence in both paths: the same costs, nothing thrown.
+TEST(EpipolarCostVolume, Int8HandlesNonFiniteFeaturesAsTheFloatPathDoes) {
+  const Scene sc;
+  const Texture tex(sc.dim, 13);
+  FeatureMap fa = sc.features(tex, [](const Eigen::Vector2d& p) { return p; });
+  FeatureMap fb = sc.features(
+      tex, [&](const Eigen::Vector2d& p) { return Eigen::Vector2d(sc.o + (p - sc.o) / kScale); });
+  for (int y = 0; y < 20; ++y)
+    for (int x = 0; x < sc.size.width; ++x) fb.at(x, y)[3] = std::nanf("");
+  fa.at(60, 40)[0] = std::numeric_limits<float>::infinity();
+  const EpipolarSearch s = search(sc, -0.2, -5.f, 40.f);
+  EpipolarCostOptions exact;
+  exact.int8 = false;
+  const CostVolume c8 = buildEpipolarCostVolume(fa, fb, s);
+  const CostVolume c32 = buildEpipolarCostVolume(fa, fb, s, exact);
+  int worst = 0;
+  for (int y = 0; y < s.roi.height; ++y)
+    for (int x = 0; x < s.roi.width; ++x)
+      for (int k = 0; k < s.labels(); ++k)
+        worst = std::max(worst, std::abs(c8.at(y, x)[k] - c32.at(y, x)[k]));
+  EXPECT_LE(worst, 1);
 }
 
 }  // namespace semantic_flow

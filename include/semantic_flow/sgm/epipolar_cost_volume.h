@@ -71,6 +71,9 @@ struct EpipolarCostOptions {
   // Labels whose position leaves image B get this cost (no evidence either way: the SGM
   // smoothness decides, and the left-right check then rejects pixels that leave the view).
   int out_of_view_cost = 256;
+  // Scores from int8 copies of the features (AVX-512 VNNI; matcher/quantized_features.h)
+  // instead of fp32: several times faster, costs within about one unit.
+  bool int8 = true;
 };
 
 // Costs of `search` between features of image A and image B (full-image feature maps).

@@ -1,0 +1,186 @@
+#pragma once
+// int8 copies of FeatureMaps and their dot products, shared by the matcher's top-K search and
+// the epipolar cost volumes of the SGM stages. Header-only so the inner loops inline.
+//
+// Why int8: a 128-d fp32 dot product is bound by its 16 zmm loads (the query and the candidate),
+// not by the 8 FMAs, and a 1242x375x128 fp32 map is 238 MB, far outside the caches. Quantised to
+// int8 with one scale per map, a candidate is 2 zmm loads and 2 vpdpbusd (AVX-512 VNNI), the
+// map is 60 MB, and the scores are exact integers, so every search ranks them identically.
+// The error of the score is below one quantisation step per element (<1 % of max |f|).
+// Without VNNI in the build (SF_NATIVE=OFF on an older CPU) the same code runs as plain loops.
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <string>
+#include <vector>
+
+#if defined(__AVX512F__) && defined(__AVX512VNNI__) && defined(__AVX512BW__)
+#include <immintrin.h>
+#define SF_MATCH_VNNI 1
+#endif
+
+#include <opencv2/core.hpp>
+#include <opencv2/core/utility.hpp>
+
+#include "semantic_flow/error.h"
+#include "semantic_flow/matcher/feature_map.h"
+
+namespace semantic_flow {
+namespace detail {
+
+// The pixels `region` of a FeatureMap quantised to q = round(f / scale) in [-127, 127], each
+// vector zero-padded to `stride` (a multiple of 64 bytes); `scale` is max |f| over the region
+// / 127. The first image's vectors are stored offset to unsigned (q + 128, the u8 operand of
+// vpdpbusd); the second image's stay signed and carry `offset_sum` = 128 * sum(q), which
+// removes the offset again:
+//   sum (q_a + 128) q_b - 128 sum q_b = sum q_a q_b.
+// at() / offsetSum() take the full map's pixel coordinates (inside the region).
+struct QuantizedMap {
+  int x0 = 0, y0 = 0;  // the region's corner in the full map
+  int width = 0;       // the region's size
+  int height = 0;
+  int stride = 0;
+  float scale = 1.f;
+  bool unsigned_offset = false;  // true for the first image
+  std::vector<uint8_t> data;     // u8 (first) or s8 bit patterns (second)
+  std::vector<int32_t> offset_sum;
+  // Pixels whose feature had a NaN or infinite value (stored as zeros), with kMarkInvalid;
+  // empty when there were none.
+  std::vector<uint8_t> invalid;
+
+  size_t index(int x, int y) const {
+    return static_cast<size_t>(y - y0) * width + static_cast<size_t>(x - x0);
+  }
+  const uint8_t* at(int x, int y) const { return data.data() + index(x, y) * stride; }
+  int32_t offsetSum(int x, int y) const { return offset_sum[index(x, y)]; }
+  bool valid(int x, int y) const { return invalid.empty() || !invalid[index(x, y)]; }
+};
+
+// What quantize() does with a non-finite feature value: throw (the matcher: a network never
+// gives one, so it is a bug upstream), or mark the pixel invalid (the cost volumes, whose fp32
+// form gave such pixels NaN scores, i.e. "no evidence").
+enum class NonFinite { kThrow, kMarkInvalid };
+
+inline QuantizedMap quantize(const FeatureMap& f, bool as_first, cv::Rect region,
+                             NonFinite non_finite = NonFinite::kThrow) {
+  region &= cv::Rect(0, 0, f.width, f.height);
+  QuantizedMap q;
+  q.x0 = region.x;
+  q.y0 = region.y;
+  q.width = region.width;
+  q.height = region.height;
+  q.stride = (f.dim + 63) / 64 * 64;
+  q.unsigned_offset = as_first;
+  const size_t n = static_cast<size_t>(q.width) * q.height;
+  if (n == 0) return q;
+  std::vector<float> row_max(static_cast<size_t>(q.height), 0.f);
+  std::vector<uint8_t> row_bad(static_cast<size_t>(q.height), 0);
+  cv::parallel_for_(cv::Range(0, q.height), [&](const cv::Range& rows) {
+    for (int r = rows.start; r < rows.end; ++r) {
+      const float* src = f.at(q.x0, q.y0 + r);
+      float m = 0.f;
+      for (size_t i = 0; i < static_cast<size_t>(q.width) * f.dim; ++i) {
+        if (!std::isfinite(src[i])) {
+          row_bad[r] = 1;
+        } else {
+          m = std::max(m, std::fabs(src[i]));
+        }
+      }
+      row_max[r] = m;
+    }
+  });
+  const bool any_bad = std::find(row_bad.begin(), row_bad.end(), 1) != row_bad.end();
+  if (any_bad && non_finite == NonFinite::kThrow) {
+    throw Error("feature map contains NaN or infinite values");
+  }
+  if (any_bad) q.invalid.assign(n, 0);
+  const float max_abs = *std::max_element(row_max.begin(), row_max.end());
+  q.scale = max_abs > 0.f ? max_abs / 127.f : 1.f;
+  const float inv = 1.f / q.scale;
+  // Padding: 128 (the offset zero) in the first map, 0 in the second, so it adds nothing.
+  q.data.assign(n * q.stride, as_first ? 128 : 0);
+  if (!as_first) q.offset_sum.assign(n, 0);
+  cv::parallel_for_(cv::Range(0, q.height), [&](const cv::Range& rows) {
+    for (int r = rows.start; r < rows.end; ++r) {
+      for (int x = 0; x < q.width; ++x) {
+        const size_t p = static_cast<size_t>(r) * q.width + x;
+        const float* src = f.at(q.x0 + x, q.y0 + r);
+        uint8_t* dst = q.data.data() + p * q.stride;
+        int32_t sum = 0;
+        bool finite = true;
+        for (int c = 0; c < f.dim; ++c) finite = finite && std::isfinite(src[c]);
+        if (!finite) {
+          q.invalid[p] = 1;  // zeros (the padding value) stay in place
+          continue;
+        }
+        for (int c = 0; c < f.dim; ++c) {
+          const int v = cvRound(src[c] * inv);  // |v| <= 127 by the choice of scale
+          sum += v;
+          dst[c] = static_cast<uint8_t>(as_first ? v + 128 : v);
+        }
+        if (!as_first) q.offset_sum[p] = 128 * sum;
+      }
+    }
+  });
+  return q;
+}
+
+inline QuantizedMap quantize(const FeatureMap& f, bool as_first) {
+  return quantize(f, as_first, cv::Rect(0, 0, f.width, f.height));
+}
+
+// sum_c a[c] * b[c] with a as u8 and b as s8, over `stride` bytes (a multiple of 64).
+inline int32_t dotU8S8(const uint8_t* a, const uint8_t* b, int stride) {
+#ifdef SF_MATCH_VNNI
+  __m512i acc = _mm512_setzero_si512();
+  for (int i = 0; i < stride; i += 64) {
+    acc = _mm512_dpbusd_epi32(acc, _mm512_loadu_si512(a + i), _mm512_loadu_si512(b + i));
+  }
+  alignas(64) int32_t lanes[16];
+  _mm512_store_si512(lanes, acc);
+  int32_t sum = 0;
+  for (int32_t v : lanes) sum += v;
+  return sum;
+#else
+  int32_t sum = 0;
+  for (int i = 0; i < stride; ++i) sum += static_cast<int32_t>(a[i]) * static_cast<int8_t>(b[i]);
+  return sum;
+#endif
+}
+
+// Four independent dot products (a[j], b[j]); the four accumulators are reduced together, which
+// amortises the horizontal sums that dominate a single short dot product.
+inline void dotU8S8x4(const uint8_t* const a[4], const uint8_t* const b[4], int stride,
+                      int32_t out[4]) {
+#ifdef SF_MATCH_VNNI
+  __m512i s0 = _mm512_setzero_si512(), s1 = s0, s2 = s0, s3 = s0;
+  for (int i = 0; i < stride; i += 64) {
+    s0 = _mm512_dpbusd_epi32(s0, _mm512_loadu_si512(a[0] + i), _mm512_loadu_si512(b[0] + i));
+    s1 = _mm512_dpbusd_epi32(s1, _mm512_loadu_si512(a[1] + i), _mm512_loadu_si512(b[1] + i));
+    s2 = _mm512_dpbusd_epi32(s2, _mm512_loadu_si512(a[2] + i), _mm512_loadu_si512(b[2] + i));
+    s3 = _mm512_dpbusd_epi32(s3, _mm512_loadu_si512(a[3] + i), _mm512_loadu_si512(b[3] + i));
+  }
+  // The masked forms with an explicit zero source: GCC 12's unmasked ones pass an "undefined"
+  // operand that trips -Wmaybe-uninitialized.
+  const __m512i z = _mm512_setzero_si512();
+  const __mmask16 all = 0xffff;
+  // Per 128-bit block: [s0 s1 s0 s1] partial sums, then [s0 s1 s2 s3].
+  const __m512i t01 = _mm512_add_epi32(_mm512_mask_unpacklo_epi32(z, all, s0, s1),
+                                       _mm512_mask_unpackhi_epi32(z, all, s0, s1));
+  const __m512i t23 = _mm512_add_epi32(_mm512_mask_unpacklo_epi32(z, all, s2, s3),
+                                       _mm512_mask_unpackhi_epi32(z, all, s2, s3));
+  const __m512i u = _mm512_add_epi32(_mm512_mask_unpacklo_epi64(z, 0xff, t01, t23),
+                                     _mm512_mask_unpackhi_epi64(z, 0xff, t01, t23));
+  const __m128i z4 = _mm_setzero_si128();
+  __m128i r = _mm_add_epi32(_mm512_mask_extracti32x4_epi32(z4, 0xf, u, 0),
+                            _mm512_mask_extracti32x4_epi32(z4, 0xf, u, 1));
+  r = _mm_add_epi32(r, _mm512_mask_extracti32x4_epi32(z4, 0xf, u, 2));
+  r = _mm_add_epi32(r, _mm512_mask_extracti32x4_epi32(z4, 0xf, u, 3));
+  _mm_storeu_si128(reinterpret_cast<__m128i*>(out), r);
+#else
+  for (int j = 0; j < 4; ++j) out[j] = dotU8S8(a[j], b[j], stride);
+#endif
+}
+
+}  // namespace detail
+}  // namespace semantic_flow
