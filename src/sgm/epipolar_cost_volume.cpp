@@ -70,11 +70,20 @@ bool bilinearAt(float x, float y, int w, int h, Bilinear* b) {
   return true;
 }
 
-// The int8 form of bilinearScore: `a` is image A's quantised (u8) vector, `qb` image B's map
-// (covering every position the search reaches); the four integer dot products are exact, the
-// result is in the same units as the fp32 score.
-float bilinearScoreInt8(const uint8_t* a, const detail::QuantizedMap& qb, float score_scale,
-                        float x, float y, int w, int h) {
+// Image A's query vector of the int8 scores: signed, with 128 * sum(q) (the u8 offset of B's
+// vectors, removed once per dot product).
+struct QueryInt8 {
+  const uint8_t* q = nullptr;  // s8 bit patterns, stride bytes
+  int32_t offset = 0;
+  float scale = 0.f;
+};
+
+// The int8 form of bilinearScore: `a` is image A's query, `qb` image B's map (u8, covering every
+// position the search reaches). B is the unsigned side so that the offset correction is A's
+// single constant rather than a load per neighbour; the four integer dot products are exact,
+// the result is in the same units as the fp32 score.
+inline float bilinearScoreInt8(const QueryInt8& a, const detail::QuantizedMap& qb, float x, float y,
+                               int w, int h) {
   Bilinear b;
   if (!bilinearAt(x, y, w, h, &b)) return std::numeric_limits<float>::quiet_NaN();
   if (!qb.invalid.empty() &&
@@ -82,16 +91,27 @@ float bilinearScoreInt8(const uint8_t* a, const detail::QuantizedMap& qb, float 
        (b.w01 > 0 && !qb.valid(b.x0, b.y1)) || (b.w11 > 0 && !qb.valid(b.x1, b.y1)))) {
     return std::numeric_limits<float>::quiet_NaN();  // as the fp32 dot with a NaN feature
   }
-  const uint8_t* as[4] = {a, a, a, a};
   const uint8_t* bs[4] = {qb.at(b.x0, b.y0), qb.at(b.x1, b.y0), qb.at(b.x0, b.y1),
                           qb.at(b.x1, b.y1)};
+  const uint8_t* as[4] = {a.q, a.q, a.q, a.q};
   int32_t d[4];
-  detail::dotU8S8x4(as, bs, qb.stride, d);
-  d[0] -= qb.offsetSum(b.x0, b.y0);
-  d[1] -= qb.offsetSum(b.x1, b.y0);
-  d[2] -= qb.offsetSum(b.x0, b.y1);
-  d[3] -= qb.offsetSum(b.x1, b.y1);
-  return score_scale * (b.w00 * d[0] + b.w10 * d[1] + b.w01 * d[2] + b.w11 * d[3]);
+  detail::dotU8S8x4(bs, as, qb.stride, d);
+  const float sum = b.w00 * d[0] + b.w10 * d[1] + b.w01 * d[2] + b.w11 * d[3];
+  return a.scale * qb.scale * (sum - static_cast<float>(a.offset));  // the weights sum to 1
+}
+
+// Pulls the two rows of B's vectors around (x, y) towards the cache ahead of their use: the
+// labels walk a line across B's rows, which the hardware prefetchers do not follow.
+inline void prefetchInt8(const detail::QuantizedMap& qb, float x, float y, int w, int h) {
+  Bilinear b;
+  if (!bilinearAt(x, y, w, h, &b)) return;
+  // x0 and x1 are adjacent: 2 * stride contiguous bytes on each of the two rows.
+  const uint8_t* r0 = qb.at(b.x0, b.y0);
+  const uint8_t* r1 = qb.at(b.x0, b.y1);
+  for (int o = 0; o < 2 * qb.stride; o += 64) {
+    __builtin_prefetch(r0 + o);
+    __builtin_prefetch(r1 + o);
+  }
 }
 
 // The part of image B (w x h) that the labels of `search` can reach: a pixel's positions lie on
@@ -249,18 +269,26 @@ cv::Rect boxOnLevel(const Pyramid& p, int level, const cv::Rect& box) {
   return x1 > x0 && y1 > y0 ? cv::Rect(x0, y0, x1 - x0, y1 - y0) : cv::Rect();
 }
 
-// One fp32 vector as the u8 operand of the int8 dot (its own scale), padded to `stride`;
-// returns the scale, or 0 for a vector with a non-finite value.
-float quantizeVector(const float* f, int dim, int stride, uint8_t* out) {
+// One fp32 vector as an int8 query (its own scale), padded to `stride`; false for a vector with
+// a non-finite value.
+bool quantizeVector(const float* f, int dim, int stride, uint8_t* out, QueryInt8* q) {
   float m = 0.f;
   for (int c = 0; c < dim; ++c) {
-    if (!std::isfinite(f[c])) return 0.f;
+    if (!std::isfinite(f[c])) return false;
     m = std::max(m, std::fabs(f[c]));
   }
   const float scale = m > 0.f ? m / 127.f : 1.f, inv = 1.f / scale;
-  for (int c = 0; c < dim; ++c) out[c] = static_cast<uint8_t>(cvRound(f[c] * inv) + 128);
-  std::fill(out + dim, out + stride, uint8_t{128});
-  return scale;
+  int32_t sum = 0;
+  for (int c = 0; c < dim; ++c) {
+    const int v = cvRound(f[c] * inv);
+    sum += v;
+    out[c] = static_cast<uint8_t>(static_cast<int8_t>(v));
+  }
+  std::fill(out + dim, out + stride, uint8_t{0});
+  q->q = out;
+  q->offset = 128 * sum;
+  q->scale = scale;
+  return true;
 }
 
 // The same scores as scoreFloat from int8 copies (quantized_features.h): A's roi and the parts
@@ -275,62 +303,69 @@ void scoreInt8(const FeatureMap& fa, const FeatureMap& fb, const EpipolarSearch&
   const cv::Rect reach = reachableRegion(search, fb.width, fb.height);
   if (reach.empty()) return;  // every label of every pixel leaves image B: all NaN
   constexpr auto kMark = detail::NonFinite::kMarkInvalid;
-  const detail::QuantizedMap qa = detail::quantize(fa, true, roi, kMark);
-  const detail::QuantizedMap qb = detail::quantize(fb, false, reach, kMark);
+  const detail::QuantizedMap qa = detail::quantize(fa, false, roi, kMark);
+  const detail::QuantizedMap qb = detail::quantize(fb, true, reach, kMark);
   std::vector<detail::QuantizedMap> qb_levels;
   for (size_t i = 0; i < pb.levels.size(); ++i) {
     const int l = static_cast<int>(i);
     qb_levels.push_back(
-        detail::quantize(*pb.levels[i].features, false, boxOnLevel(pb, l, reach), kMark));
+        detail::quantize(*pb.levels[i].features, true, boxOnLevel(pb, l, reach), kMark));
   }
   cv::parallel_for_(cv::Range(0, roi.height), [&](const cv::Range& r) {
     // Per pixel: image A's quantised feature at each of its levels, sampled when first needed.
     std::vector<float> a_float(fa.dim);
     std::vector<uint8_t> a_level(pa.levels.size() * qa.stride);
-    std::vector<float> a_scale(pa.levels.size());
+    std::vector<QueryInt8> a_query(pa.levels.size());
     std::vector<int8_t> a_state(pa.levels.size());  // 0 unknown, 1 sampled, -1 outside
+    std::vector<cv::Point2f> pos(n);
     for (int y = r.start; y < r.end; ++y) {
       const uchar* m = search.mask.ptr<uchar>(y);
       for (int x = 0; x < roi.width; ++x) {
-        if (!m[x] || !qa.valid(x + roi.x, y + roi.y)) continue;  // NaN scores, as in fp32
-        const uint8_t* a = qa.at(x + roi.x, y + roi.y);
+        const int xa = x + roi.x, ya = y + roi.y;
+        if (!m[x] || !qa.valid(xa, ya)) continue;  // NaN scores, as in fp32
+        const QueryInt8 a{qa.at(xa, ya), qa.offsetSum(xa, ya), qa.scale};
+        for (int k = 0; k < n; ++k) pos[k] = search.position(x, y, static_cast<float>(k));
+        if (!adaptive) {
+          constexpr int kAhead = 6;  // labels: ~memory latency / time per label
+          for (int k = 0; k < std::min(kAhead, n); ++k)
+            prefetchInt8(qb, pos[k].x, pos[k].y, fb.width, fb.height);
+          for (int k = 0; k < n; ++k) {
+            if (k + kAhead < n)
+              prefetchInt8(qb, pos[k + kAhead].x, pos[k + kAhead].y, fb.width, fb.height);
+            slices[k].at<float>(y, x) =
+                bilinearScoreInt8(a, qb, pos[k].x, pos[k].y, fb.width, fb.height);
+          }
+          continue;
+        }
         std::fill(a_state.begin(), a_state.end(), 0);
         for (int k = 0; k < n; ++k) {
-          const cv::Point2f pos = search.position(x, y, static_cast<float>(k));
           float score = std::nanf("");
           const float log_e =
-              adaptive ? std::log(std::max(search.expansion(x, y, static_cast<float>(k)), 1e-3f))
-                       : 0.f;
+              std::log(std::max(search.expansion(x, y, static_cast<float>(k)), 1e-3f));
           const int lb = log_e > 0 ? pb.nearest(log_e) : -1;
           const int la = log_e < 0 ? pa.nearest(-log_e) : -1;
           if (lb >= 0) {
-            const cv::Point2f q = pb.toLevel(lb, pos);
+            const cv::Point2f q = pb.toLevel(lb, pos[k]);
             const FeatureMap& level = *pb.levels[lb].features;
             const detail::QuantizedMap& ql = qb_levels[lb];
-            if (!ql.data.empty()) {
-              score = bilinearScoreInt8(a, ql, qa.scale * ql.scale, q.x, q.y, level.width,
-                                        level.height);
-            }
+            if (!ql.data.empty())
+              score = bilinearScoreInt8(a, ql, q.x, q.y, level.width, level.height);
           } else if (la >= 0) {
-            uint8_t* al = a_level.data() + static_cast<size_t>(la) * qa.stride;
             if (a_state[la] == 0) {
-              const cv::Point2f q = pa.toLevel(
-                  la, cv::Point2f(static_cast<float>(x + roi.x), static_cast<float>(y + roi.y)));
+              const cv::Point2f q =
+                  pa.toLevel(la, cv::Point2f(static_cast<float>(xa), static_cast<float>(ya)));
+              uint8_t* al = a_level.data() + static_cast<size_t>(la) * qa.stride;
               a_state[la] =
-                  sampleFeature(*pa.levels[la].features, q.x, q.y, a_float.data()) ? 1 : -1;
-              if (a_state[la] > 0) {
-                a_scale[la] = quantizeVector(a_float.data(), fa.dim, qa.stride, al);
-                if (a_scale[la] == 0.f) a_state[la] = -1;
-              }
+                  sampleFeature(*pa.levels[la].features, q.x, q.y, a_float.data()) &&
+                          quantizeVector(a_float.data(), fa.dim, qa.stride, al, &a_query[la])
+                      ? 1
+                      : -1;
             }
             // A's patch shrunk to B's size against B's full-size feature.
-            if (a_state[la] > 0) {
-              score = bilinearScoreInt8(al, qb, a_scale[la] * qb.scale, pos.x, pos.y, fb.width,
-                                        fb.height);
-            }
+            if (a_state[la] > 0)
+              score = bilinearScoreInt8(a_query[la], qb, pos[k].x, pos[k].y, fb.width, fb.height);
           } else {
-            score =
-                bilinearScoreInt8(a, qb, qa.scale * qb.scale, pos.x, pos.y, fb.width, fb.height);
+            score = bilinearScoreInt8(a, qb, pos[k].x, pos[k].y, fb.width, fb.height);
           }
           slices[k].at<float>(y, x) = score;
         }
