@@ -117,6 +117,11 @@ struct FlowPipeline::Frame {
   Eigen::Matrix3d K;  // at the processing scale
   bool intrinsics_known = false;
   FeatureMap features;
+  // Features of the copies shrunk by each of options.object_scales, computed the first time a
+  // pair with objects needs them and kept with the frame: in push() a frame is the second of
+  // one pair and the first of the next, so each frame's copies are computed once. Mutable:
+  // a cache of a const frame; run() is never called concurrently on one pipeline.
+  mutable std::vector<FeatureMap> shrunk;
 };
 
 const char* toString(FlowSource s) {
@@ -337,19 +342,20 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
   ObjectFlowInputs object_inputs;
   if (bg.status == BackgroundStatus::kOk) object_inputs.background_F = bg.F_used;
   // Features of shrunk copies of both frames for the scale-adaptive object costs.
-  std::vector<FeatureMap> shrunk1, shrunk2;
   if (!ids.empty() && !options_.object_scales.empty()) {
     const auto tf = Clock::now();
-    for (double f : options_.object_scales) {
-      for (const Frame* frame : {&a, &b}) {
+    for (const Frame* frame : {&a, &b}) {
+      if (frame->shrunk.size() == options_.object_scales.size()) continue;  // cached
+      frame->shrunk.clear();
+      for (double f : options_.object_scales) {
         cv::Mat small;
         cv::resize(frame->image, small, cv::Size(), 1.0 / f, 1.0 / f, cv::INTER_AREA);
-        (frame == &a ? shrunk1 : shrunk2).push_back(computeFeatures(small));
+        frame->shrunk.push_back(computeFeatures(small));
       }
     }
     for (size_t k = 0; k < options_.object_scales.size(); ++k) {
-      object_inputs.levels1.push_back({options_.object_scales[k], &shrunk1[k]});
-      object_inputs.levels2.push_back({options_.object_scales[k], &shrunk2[k]});
+      object_inputs.levels1.push_back({options_.object_scales[k], &a.shrunk[k]});
+      object_inputs.levels2.push_back({options_.object_scales[k], &b.shrunk[k]});
     }
     out.seconds.features += since(tf);
     t0 = Clock::now();  // the objects' seconds leave the feature time out

@@ -63,6 +63,27 @@ TEST(FlowPipeline, StreamingGivesTheSameFlowAsPairs) {
   EXPECT_FALSE(streaming.push(small, cv::Mat(), p.K, true).has_value());
 }
 
+// Three frames of a drive with objects and the scale-adaptive object costs: the second pair
+// reuses the middle frame's features and its shrunk copies (computed while it was the second
+// frame of the first pair) and must give what a fresh pipeline gives for that pair.
+TEST(FlowPipeline, StreamingReusesAFramesShrunkFeaturesExactly) {
+  const sf::DriveSequence drive(11, 3, cv::Size(320, 96));
+  sf::PipelineOptions o = censusOptions();
+  ASSERT_FALSE(o.object_scales.empty());
+  sf::FlowPipeline streaming(o), pairwise(o);
+  std::optional<sf::PipelineResult> last;
+  for (int i = 0; i < 3; ++i) {
+    const sf::SyntheticFrame f = drive.frame(i);
+    last = streaming.push(f.image, f.instance, drive.K(), true);
+  }
+  ASSERT_TRUE(last.has_value());
+  const sf::SyntheticPair p = drive.pair(1);
+  ASSERT_GT(p.objects.size(), 0u);
+  const sf::PipelineResult fresh = pairwise.process(toInput(p));
+  EXPECT_EQ(cv::norm(last->flow.flow, fresh.flow.flow, cv::NORM_INF), 0.0);
+  EXPECT_EQ(last->objects.size(), fresh.objects.size());
+}
+
 TEST(FlowPipeline, IdenticalFramesGiveZeroFlow) {
   const sf::SyntheticPair p = sf::generatePair(7, 0, cv::Size(320, 96));
   sf::FramePair in = toInput(p);
