@@ -171,7 +171,8 @@ bool fitLine(const std::vector<double>& d, const std::vector<double>& w, double 
 BackgroundGeometry estimateBackgroundGeometry(const cv::Mat& image1, const cv::Mat& image2,
                                               const cv::Mat& foreground, const Eigen::Matrix3d& K,
                                               bool intrinsics_known, const BackgroundFlowOptions& o,
-                                              const Eigen::Matrix3d* prior_F) {
+                                              const Eigen::Matrix3d* prior_F,
+                                              const SiftSource* sift_source) {
   const auto t0 = Clock::now();
   if (image1.empty() || image2.size() != image1.size()) {
     throw Error("estimateBackgroundGeometry: the two images must be non-empty and of one size");
@@ -179,22 +180,49 @@ BackgroundGeometry estimateBackgroundGeometry(const cv::Mat& image1, const cv::M
   if (!foreground.empty() && (foreground.size() != image1.size() || foreground.type() != CV_8UC1)) {
     throw Error("estimateBackgroundGeometry: foreground must be an image-sized CV_8U mask");
   }
-  const cv::Mat g1 = toGrey(image1), g2 = toGrey(image2);
+  const bool hires = sift_source && !sift_source->image1.empty();
+  if (hires && (sift_source->image2.size() != sift_source->image1.size() ||
+                sift_source->image1.cols < image1.cols || sift_source->image1.rows < image1.rows)) {
+    throw Error(
+        "estimateBackgroundGeometry: the SIFT images must be of one size, at least the "
+        "flow's");
+  }
+  const cv::Mat g1 = toGrey(hires ? sift_source->image1 : image1);
+  const cv::Mat g2 = toGrey(hires ? sift_source->image2 : image2);
+  // SIFT-image pixels per flow pixel, per axis.
+  const double fx = static_cast<double>(g1.cols) / image1.cols;
+  const double fy = static_cast<double>(g1.rows) / image1.rows;
   cv::Mat sift_mask(g1.size(), CV_8U, cv::Scalar(255));
   if (!foreground.empty()) {
     cv::Mat grown = foreground != 0;
-    if (o.foreground_margin_px > 0) {
-      const int k = 2 * o.foreground_margin_px + 1;
+    if (hires) cv::resize(grown, grown, g1.size(), 0, 0, cv::INTER_NEAREST);
+    const int margin = static_cast<int>(std::lround(o.foreground_margin_px * fx));
+    if (margin > 0) {
+      const int k = 2 * margin + 1;
       cv::dilate(grown, grown, cv::getStructuringElement(cv::MORPH_ELLIPSE, cv::Size(k, k)));
     }
     sift_mask.setTo(0, grown);
   }
   BackgroundGeometry g;
   siftMatches(g1, g2, sift_mask, o, g.p1, g.p2);
-  g.fit = estimateFundamental(g.p1, g.p2, o.fundamental, prior_F);
+  if (hires) {
+    for (auto* pts : {&g.p1, &g.p2})
+      for (cv::Point2f& p : *pts) {
+        p.x = static_cast<float>((p.x + 0.5) / fx - 0.5);
+        p.y = static_cast<float>((p.y + 0.5) / fy - 0.5);
+      }
+  }
+  // The homography (degeneracy) test's threshold stands for keypoint noise, which is in pixels
+  // of the image SIFT ran on: at the processing scale it shrinks with it. Left at processing
+  // pixels it let a plane explain the slow, distant parallax of a forward drive that the
+  // sharper input-resolution keypoints resolve (sf_run on a synthetic set: one of 6 pairs
+  // flagged degenerate, its F good).
+  FundamentalOptions fo = o.fundamental;
+  if (hires) fo.homography_threshold_px /= std::max(fx, fy);
+  g.fit = estimateFundamental(g.p1, g.p2, fo, prior_F);
   if (intrinsics_known) {
     g.has_essential = true;
-    g.essential = estimateEssential(g.p1, g.p2, K, o.fundamental);
+    g.essential = estimateEssential(g.p1, g.p2, K, fo);
   }
   g.seconds = since(t0);
   return g;
@@ -324,7 +352,8 @@ BackgroundFlowResult estimateBackgroundFlow(const cv::Mat& image1, const cv::Mat
                                             const FeatureMap& f1, const FeatureMap& f2,
                                             const cv::Mat& foreground, const Eigen::Matrix3d& K,
                                             bool intrinsics_known, const BackgroundFlowOptions& o,
-                                            const Eigen::Matrix3d* prior_F) {
+                                            const Eigen::Matrix3d* prior_F,
+                                            const SiftSource* sift_source) {
   const cv::Size size = image1.size();
   if (image1.empty() || image2.size() != size) {
     throw Error("estimateBackgroundFlow: the two images must be non-empty and of one size");
@@ -359,7 +388,7 @@ BackgroundFlowResult estimateBackgroundFlow(const cv::Mat& image1, const cv::Mat
   // ---- 1. SIFT on the background, F (and E)
   const bool have_prior = prior_F && prior_F->allFinite() && prior_F->norm() > 0;
   BackgroundGeometry geo = estimateBackgroundGeometry(g1, g2, foreground, K, intrinsics_known, o,
-                                                      have_prior ? prior_F : nullptr);
+                                                      have_prior ? prior_F : nullptr, sift_source);
   const std::vector<cv::Point2f>& p1 = geo.p1;
   const std::vector<cv::Point2f>& p2 = geo.p2;
   r.sift_matches = static_cast<int>(p1.size());

@@ -113,6 +113,7 @@ void interpolateInside(const cv::Mat& image, const cv::Mat& mask, const FlowFiel
 struct FlowPipeline::Frame {
   cv::Size input_size;
   cv::Mat image;      // BGR at the processing scale
+  cv::Mat input;      // the input in BGR when processing_scale < 1 (the background's SIFT)
   cv::Mat instances;  // CV_16U at the processing scale (empty = none)
   Eigen::Matrix3d K;  // at the processing scale
   bool intrinsics_known = false;
@@ -201,6 +202,7 @@ std::shared_ptr<const FlowPipeline::Frame> FlowPipeline::prepare(const cv::Mat& 
   const cv::Mat bgr = toBgr8(image);
   if (s < 1.0) {
     cv::resize(bgr, f->image, cv::Size(), s, s, cv::INTER_AREA);
+    f->input = bgr;
   } else {
     f->image = bgr.clone();
   }
@@ -304,9 +306,12 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
   const Eigen::Matrix3d prior_F = ego_prior && a.intrinsics_known
                                       ? fundamentalFromMotion(a.K, *ego_prior)
                                       : Eigen::Matrix3d::Zero();
-  const BackgroundFlowResult bg =
-      estimateBackgroundFlow(a.image, b.image, a.features, b.features, foreground, a.K,
-                             a.intrinsics_known, background_opts, &prior_F);
+  // At a reduced scale SIFT still looks at the input resolution (background_flow.h).
+  const SiftSource sift_input{a.input, b.input};
+  const BackgroundFlowResult bg = estimateBackgroundFlow(
+      a.image, b.image, a.features, b.features, foreground, a.K, a.intrinsics_known,
+      background_opts, &prior_F,
+      options_.sift_at_input_resolution && !a.input.empty() ? &sift_input : nullptr);
   out.seconds.background = since(t0);
   out.ego_prior = bg.prior_use;
 

@@ -61,6 +61,9 @@ void addPipelineArguments(CliArgs& args) {
       .option("cost-precision", "int8|fp32",
               "scores of the epipolar SGM cost volumes (int8: VNNI dot products, ~1 unit off)",
               false, "int8")
+      .option("sift-resolution", "input|processing",
+              "background SIFT on the input images or on the reduced ones (with --scale < 1)",
+              false, "input")
       .option("scale", "S", "processing scale of the input (1 = full resolution)", false,
               std::to_string(d.processing_scale))
       .option("top-k", "K", "candidates per pixel (paper: 30)", false, std::to_string(d.topk.k))
@@ -114,6 +117,11 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
     throw Error("--cost-precision must be int8 or fp32 (got '" + cost_precision + "')");
   }
   o.object.cost.int8 = o.background.cost.int8 = cost_precision == "int8";
+  const std::string sift_resolution = args.get("sift-resolution");
+  if (sift_resolution != "input" && sift_resolution != "processing") {
+    throw Error("--sift-resolution must be input or processing (got '" + sift_resolution + "')");
+  }
+  o.sift_at_input_resolution = sift_resolution == "input";
   o.processing_scale = args.getDouble("scale");
   o.topk.k = args.getInt("top-k");
   o.topk.coarse_k = std::max(o.topk.coarse_k, o.topk.k);

@@ -497,6 +497,7 @@ void FlowNodelet::configCb(SemanticFlowConfig& c, uint32_t) {
   o.mask_erosion_px = c.mask_erosion_px;
   o.background.planes.superpixel_size = c.superpixel_size;
   o.background.extrapolation_samples = c.extrapolation_samples;
+  o.sift_at_input_resolution = c.sift_at_input_resolution;
   o.processing_scale = c.processing_scale;
   options_changed_ = true;
 }

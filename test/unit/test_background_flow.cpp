@@ -1,5 +1,6 @@
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cmath>
 #include <random>
 
@@ -331,6 +332,40 @@ TEST(BackgroundFlow, AnEgoMotionPriorJoinsTheRansacAndStandsInWhenSiftFails) {
   const sf::BackgroundFlowResult none = sf::estimateBackgroundFlow(
       s.image(false), s.image(true), s.features(false), s.features(true), cv::Mat(), s.K, true, o);
   EXPECT_EQ(none.status, sf::BackgroundStatus::kFailed) << none.status_text;
+}
+
+// SIFT on a 2x input (SiftSource) for flow on the reduced images: the matches come back in the
+// reduced images' pixels (on the true F of that grid), and there are more of them.
+TEST(BackgroundFlow, SiftOnTheInputResolutionMapsToTheFlowsPixels) {
+  const Street lo(forwardDrive());
+  Street hi(forwardDrive());
+  hi.size = cv::Size(640, 240);
+  // The camera whose 2x area-reduced image is lo's: x_lo = (x_hi + 0.5) / 2 - 0.5.
+  hi.K << 360, 0, 319.5, 0, 360, 119.5, 0, 0, 1;
+  const sf::SiftSource source{hi.image(false), hi.image(true)};
+  const sf::BackgroundGeometry plain =
+      sf::estimateBackgroundGeometry(lo.image(false), lo.image(true), cv::Mat(), lo.K, true);
+  const sf::BackgroundGeometry sharp = sf::estimateBackgroundGeometry(
+      lo.image(false), lo.image(true), cv::Mat(), lo.K, true, {}, nullptr, &source);
+  // Each match against the true correspondence of its first point on lo's grid: median 0.056 px;
+  // a mapping without the half-pixel shift (both points off by 0.25 px) gave 0.100.
+  std::vector<double> d;
+  for (size_t i = 0; i < sharp.p1.size(); ++i) {
+    EXPECT_TRUE(cv::Rect2f(-0.5f, -0.5f, 320.f, 120.f).contains(sharp.p1[i]));
+    const Eigen::Vector3d X2 = lo.motion.apply(lo.hit1(sharp.p1[i].x, sharp.p1[i].y));
+    const Eigen::Vector3d q = lo.K * X2;
+    d.push_back((q.head<2>() / q.z() - Eigen::Vector2d(sharp.p2[i].x, sharp.p2[i].y)).norm());
+  }
+  ASSERT_GT(d.size(), 20u);
+  std::nth_element(d.begin(), d.begin() + d.size() / 2, d.end());
+  EXPECT_LT(d[d.size() / 2], 0.08) << "median error of the matches";
+  EXPECT_GT(sharp.p1.size(), 2 * plain.p1.size());
+  EXPECT_EQ(sharp.fit.status, sf::FitStatus::Ok) << sharp.fit.reason;
+  // A SIFT image smaller than the flow's is refused.
+  const sf::SiftSource small{cv::Mat(60, 160, CV_8U, cv::Scalar(0)), cv::Mat(60, 160, CV_8U)};
+  EXPECT_THROW(sf::estimateBackgroundGeometry(lo.image(false), lo.image(true), cv::Mat(), lo.K,
+                                              true, {}, nullptr, &small),
+               sf::Error);
 }
 
 TEST(BackgroundFlow, BadInputsThrow) {

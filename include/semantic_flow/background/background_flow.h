@@ -125,6 +125,15 @@ struct BackgroundFlowResult {
   int extrapolated = 0;  // pixels filled by the extrapolation
 };
 
+// Images in which to look for the SIFT matches when the flow is computed on a reduced copy (the
+// pipeline at processing_scale < 1): keypoints are found at this resolution, where small or
+// distant texture still has corners (at half resolution a synthetic drive kept 165 matches of
+// 298 and its F lost the epipole by up to 200 px), and their coordinates are mapped to the flow's
+// pixel grid (the centre-aligned mapping cv::resize uses). Both 8-bit grey or BGR, one size.
+struct SiftSource {
+  cv::Mat image1, image2;
+};
+
 // image1/2: 8-bit grey or BGR, same size. features1/2: full-image FeatureMaps of that size.
 // foreground: CV_8U (!= 0 = some instance), image-sized, or empty. K: intrinsics (the camera's
 // when intrinsics_known, else e.g. assumedIntrinsics(size): only the de-rotation uses it then).
@@ -136,7 +145,8 @@ BackgroundFlowResult estimateBackgroundFlow(const cv::Mat& image1, const cv::Mat
                                             const FeatureMap& features2, const cv::Mat& foreground,
                                             const Eigen::Matrix3d& K, bool intrinsics_known,
                                             const BackgroundFlowOptions& options = {},
-                                            const Eigen::Matrix3d* prior_F = nullptr);
+                                            const Eigen::Matrix3d* prior_F = nullptr,
+                                            const SiftSource* sift_source = nullptr);
 
 // ---- the steps, exposed for tests, the benchmark and other stages
 
@@ -154,7 +164,8 @@ BackgroundGeometry estimateBackgroundGeometry(const cv::Mat& image1, const cv::M
                                               const cv::Mat& foreground, const Eigen::Matrix3d& K,
                                               bool intrinsics_known,
                                               const BackgroundFlowOptions& options = {},
-                                              const Eigen::Matrix3d* prior_F = nullptr);
+                                              const Eigen::Matrix3d* prior_F = nullptr,
+                                              const SiftSource* sift_source = nullptr);
 
 // Flow of omega along the lines of `field`: p' = rotated(p) + disparityFromOmega(delta, omega)
 // * direction(p). NaN omegas (or omega >= 1) give invalid pixels. Throws for an epipole at

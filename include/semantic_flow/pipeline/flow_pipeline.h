@@ -61,6 +61,9 @@ struct PipelineOptions {
   // there; 1 px let most near objects fail their fit). 0 = use object.fundamental as given.
   double object_min_threshold_input_px = 2.0;
   BackgroundFlowOptions background;
+  // With processing_scale < 1, the background's SIFT matches (its F and E) come from the input
+  // images rather than the reduced ones (SiftSource in background_flow.h).
+  bool sift_at_input_resolution = true;
   InterpolationOptions interpolation;
 };
 
