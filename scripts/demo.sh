@@ -34,11 +34,12 @@ height=${BASH_REMATCH[2]}
 ./scripts/build.sh
 rm -rf "$out"
 mkdir -p "$out"
+out="$(cd "$out" && pwd)"  # absolute: ROS_HOME below must not depend on how --out was given
 
 echo "== semantic_flow nodelet on a synthetic drive (seed 2016, $frames frames ${size})"
 # A private master on a free port, so the demo never talks to a running robot's master.
 port=$((11400 + RANDOM % 400))
-export ROS_MASTER_URI="http://127.0.0.1:$port" ROS_IP=127.0.0.1 ROS_HOME="$PWD/$out/ros"
+export ROS_MASTER_URI="http://127.0.0.1:$port" ROS_IP=127.0.0.1 ROS_HOME="$out/ros"
 set +u
 # shellcheck disable=SC1091
 source _build/devel/setup.bash
