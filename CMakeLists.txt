@@ -15,6 +15,11 @@ if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
   # The algorithms are unusable unoptimised; default to an optimised build with symbols.
   set(CMAKE_BUILD_TYPE RelWithDebInfo)
 endif()
+# RelWithDebInfo at -O3 instead of -O2: GCC 12's -O2 vectorises only loops it can replace
+# without a scalar epilogue, so the loops over a run-time label or channel count stay scalar.
+# Measured with sf_run in one session: a 1242x375 drive at --scale 0.5 7.59 / 6.28 -> 6.00 /
+# 5.73 s per pair, KITTI census at full scale 12.05 / 12.97 -> 11.93 / 12.66 s, identical flow.
+string(REPLACE "-O2" "-O3" CMAKE_CXX_FLAGS_RELWITHDEBINFO "${CMAKE_CXX_FLAGS_RELWITHDEBINFO}")
 set(CMAKE_POSITION_INDEPENDENT_CODE ON)
 add_compile_options(-Wall -Wextra)
 # The machines this runs on (a car PC, the 2-core dev boxes) are x86-64 with AVX2 at least;
