@@ -18,40 +18,8 @@ float dot(const float* a, const float* b, int n) {
   return s;
 }
 
-// Bilinear score of feature `fa` at image-B position (x, y); NaN outside image B.
-float bilinearScore(const float* fa, const FeatureMap& fb, float x, float y) {
-  if (!(x >= 0.f && y >= 0.f && x <= fb.width - 1 && y <= fb.height - 1)) {
-    return std::numeric_limits<float>::quiet_NaN();
-  }
-  const int x0 = std::min(static_cast<int>(x), fb.width - 2 < 0 ? 0 : fb.width - 2);
-  const int y0 = std::min(static_cast<int>(y), fb.height - 2 < 0 ? 0 : fb.height - 2);
-  const float ax = x - x0, ay = y - y0;
-  const int x1 = std::min(x0 + 1, fb.width - 1), y1 = std::min(y0 + 1, fb.height - 1);
-  const int n = fb.dim;
-  float s = 0.f;
-  const float w00 = (1 - ax) * (1 - ay), w10 = ax * (1 - ay), w01 = (1 - ax) * ay, w11 = ax * ay;
-  if (w00 > 0) s += w00 * dot(fa, fb.at(x0, y0), n);
-  if (w10 > 0) s += w10 * dot(fa, fb.at(x1, y0), n);
-  if (w01 > 0) s += w01 * dot(fa, fb.at(x0, y1), n);
-  if (w11 > 0) s += w11 * dot(fa, fb.at(x1, y1), n);
-  return s;
-}
-
-// The bilinear feature of `f` at (x, y) of its own pixel grid; false outside it.
-bool sampleFeature(const FeatureMap& f, float x, float y, float* out) {
-  if (!(x >= 0.f && y >= 0.f && x <= f.width - 1 && y <= f.height - 1)) return false;
-  const int x0 = std::min(static_cast<int>(x), std::max(0, f.width - 2));
-  const int y0 = std::min(static_cast<int>(y), std::max(0, f.height - 2));
-  const int x1 = std::min(x0 + 1, f.width - 1), y1 = std::min(y0 + 1, f.height - 1);
-  const float ax = x - x0, ay = y - y0;
-  const float w00 = (1 - ax) * (1 - ay), w10 = ax * (1 - ay), w01 = (1 - ax) * ay, w11 = ax * ay;
-  const float *a = f.at(x0, y0), *b = f.at(x1, y0), *c = f.at(x0, y1), *d = f.at(x1, y1);
-  for (int i = 0; i < f.dim; ++i) out[i] = w00 * a[i] + w10 * b[i] + w01 * c[i] + w11 * d[i];
-  return true;
-}
-
-// Integer-pixel neighbours and weights of a bilinear sample at (x, y) of a w x h map, clamped
-// as bilinearScore does; false outside the map.
+// Integer-pixel neighbours and weights of a bilinear sample at (x, y) of a w x h map (the last
+// row / column interpolates towards the one before it); false outside the map.
 struct Bilinear {
   int x0, y0, x1, y1;
   float w00, w10, w01, w11;
@@ -67,6 +35,30 @@ bool bilinearAt(float x, float y, int w, int h, Bilinear* b) {
   b->w10 = ax * (1 - ay);
   b->w01 = (1 - ax) * ay;
   b->w11 = ax * ay;
+  return true;
+}
+
+// Bilinear score of feature `fa` at image-B position (x, y); NaN outside image B.
+float bilinearScore(const float* fa, const FeatureMap& fb, float x, float y) {
+  Bilinear b;
+  if (!bilinearAt(x, y, fb.width, fb.height, &b)) return std::numeric_limits<float>::quiet_NaN();
+  const int n = fb.dim;
+  float s = 0.f;
+  if (b.w00 > 0) s += b.w00 * dot(fa, fb.at(b.x0, b.y0), n);
+  if (b.w10 > 0) s += b.w10 * dot(fa, fb.at(b.x1, b.y0), n);
+  if (b.w01 > 0) s += b.w01 * dot(fa, fb.at(b.x0, b.y1), n);
+  if (b.w11 > 0) s += b.w11 * dot(fa, fb.at(b.x1, b.y1), n);
+  return s;
+}
+
+// The bilinear feature of `f` at (x, y) of its own pixel grid; false outside it.
+bool sampleFeature(const FeatureMap& f, float x, float y, float* out) {
+  Bilinear b;
+  if (!bilinearAt(x, y, f.width, f.height, &b)) return false;
+  const float *p00 = f.at(b.x0, b.y0), *p10 = f.at(b.x1, b.y0);
+  const float *p01 = f.at(b.x0, b.y1), *p11 = f.at(b.x1, b.y1);
+  for (int i = 0; i < f.dim; ++i)
+    out[i] = b.w00 * p00[i] + b.w10 * p10[i] + b.w01 * p01[i] + b.w11 * p11[i];
   return true;
 }
 
@@ -184,6 +176,22 @@ struct Pyramid {
   }
 };
 
+// The copies a label of roi pixel (x, y) compares (scale-adaptive costs): B's level `b` when
+// the label magnifies (A's full-size feature against it), A's level `a` when it shrinks (against
+// B's full-size feature), -1 = the full-size map. Without levels both are -1.
+struct LevelChoice {
+  int a = -1, b = -1;
+};
+LevelChoice chooseLevels(const EpipolarSearch& search, const Pyramid& pa, const Pyramid& pb, int x,
+                         int y, int k) {
+  if (pa.levels.empty() && pb.levels.empty()) return {};
+  const float log_e = std::log(std::max(search.expansion(x, y, static_cast<float>(k)), 1e-3f));
+  LevelChoice c;
+  if (log_e > 0) c.b = pb.nearest(log_e);
+  if (log_e < 0) c.a = pa.nearest(-log_e);
+  return c;
+}
+
 // The paper's cost aggregation on one label slice: `iterations` times the mean over a
 // window x window neighbourhood of the pixels that have a score (inside the search's mask and
 // in view). Pixels without a score keep NaN.
@@ -213,7 +221,6 @@ void scoreFloat(const FeatureMap& fa, const FeatureMap& fb, const EpipolarSearch
                 const Pyramid& pa, const Pyramid& pb, std::vector<cv::Mat>& slices) {
   const cv::Rect& roi = search.roi;
   const int n = search.labels();
-  const bool adaptive = !pa.levels.empty() || !pb.levels.empty();
   cv::parallel_for_(cv::Range(0, roi.height), [&](const cv::Range& r) {
     // Per pixel: image A's feature at each of its levels, sampled when first needed.
     std::vector<float> a_level(pa.levels.size() * fa.dim);
@@ -227,11 +234,8 @@ void scoreFloat(const FeatureMap& fa, const FeatureMap& fb, const EpipolarSearch
         for (int k = 0; k < n; ++k) {
           const cv::Point2f pos = search.position(x, y, static_cast<float>(k));
           float score = std::nanf("");
-          const float log_e =
-              adaptive ? std::log(std::max(search.expansion(x, y, static_cast<float>(k)), 1e-3f))
-                       : 0.f;
-          const int lb = log_e > 0 ? pb.nearest(log_e) : -1;
-          const int la = log_e < 0 ? pa.nearest(-log_e) : -1;
+          const LevelChoice c = chooseLevels(search, pa, pb, x, y, k);
+          const int lb = c.b, la = c.a;
           if (lb >= 0) {
             const cv::Point2f q = pb.toLevel(lb, pos);
             score = bilinearScore(f, *pb.levels[lb].features, q.x, q.y);
@@ -340,10 +344,8 @@ void scoreInt8(const FeatureMap& fa, const FeatureMap& fb, const EpipolarSearch&
         std::fill(a_state.begin(), a_state.end(), 0);
         for (int k = 0; k < n; ++k) {
           float score = std::nanf("");
-          const float log_e =
-              std::log(std::max(search.expansion(x, y, static_cast<float>(k)), 1e-3f));
-          const int lb = log_e > 0 ? pb.nearest(log_e) : -1;
-          const int la = log_e < 0 ? pa.nearest(-log_e) : -1;
+          const LevelChoice c = chooseLevels(search, pa, pb, x, y, k);
+          const int lb = c.b, la = c.a;
           if (lb >= 0) {
             const cv::Point2f q = pb.toLevel(lb, pos[k]);
             const FeatureMap& level = *pb.levels[lb].features;
