@@ -173,9 +173,11 @@ void FlowPipeline::setOptions(const PipelineOptions& options) {
     extractor_ = std::make_unique<FeatureExtractor>(options.model_path, fo);
   }
   if (options.descriptor == Descriptor::kCensus) extractor_.reset();
-  // Scale or descriptor changes invalidate the cached features.
+  // Scale, descriptor or shrink-factor changes invalidate the cached features (the previous
+  // frame's own and those of its shrunk copies).
   if (options.processing_scale != options_.processing_scale ||
-      options.descriptor != options_.descriptor || reload) {
+      options.descriptor != options_.descriptor || reload ||
+      options.object_scales != options_.object_scales) {
     previous_.reset();
   }
   options_ = options;
