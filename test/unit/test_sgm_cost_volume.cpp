@@ -114,6 +114,27 @@ EpipolarSearch search(const Scene& sc, double tz, float lo, float hi) {
   return s;
 }
 
+// How far two cost volumes of one search are apart, over the search's pixels and all labels.
+struct CostDifference {
+  int worst = 0;     // largest |a - b|
+  int differ = 0;    // entries with a != b
+  int compared = 0;  // entries compared
+};
+CostDifference compareCosts(const CostVolume& a, const CostVolume& b, const EpipolarSearch& s) {
+  CostDifference r;
+  for (int y = 0; y < s.roi.height; ++y)
+    for (int x = 0; x < s.roi.width; ++x) {
+      if (!s.mask.at<uchar>(y, x)) continue;
+      for (int k = 0; k < s.labels(); ++k) {
+        const int d = std::abs(a.at(y, x)[k] - b.at(y, x)[k]);
+        r.worst = std::max(r.worst, d);
+        r.differ += d > 0;
+        ++r.compared;
+      }
+    }
+  return r;
+}
+
 }  // namespace
 
 TEST(EpipolarCostVolume, ExpansionReadsTheShrunkCopyOfImageB) {
@@ -188,22 +209,19 @@ TEST(EpipolarCostVolume, Int8CostsMatchFloatCosts) {
   exact.int8 = false;
   const CostVolume c8 = buildEpipolarCostVolume(fa, fb, s);
   const CostVolume c32 = buildEpipolarCostVolume(fa, fb, s, exact);
-  int compared = 0, differ = 0, worst = 0, out_of_view = 0;
+  int out_of_view = 0;
   for (int y = 0; y < s.roi.height; ++y)
     for (int x = 0; x < s.roi.width; ++x) {
       if (!s.mask.at<uchar>(y, x)) continue;
       for (int k = 0; k < s.labels(); ++k) {
-        const int d = std::abs(c8.at(y, x)[k] - c32.at(y, x)[k]);
-        worst = std::max(worst, d);
-        differ += d > 0;
-        ++compared;
         const cv::Point2f p = s.position(x, y, static_cast<float>(k));
         out_of_view += p.x < 0 || p.y < 0 || p.x > sc.size.width - 1 || p.y > sc.size.height - 1;
       }
     }
+  const CostDifference diff = compareCosts(c8, c32, s);
   EXPECT_GT(out_of_view, 1000);  // the test reaches the border of image B
-  EXPECT_LE(worst, 1);
-  EXPECT_LT(differ, compared / 10);
+  EXPECT_LE(diff.worst, 1);
+  EXPECT_LT(diff.differ, diff.compared / 10);
 }
 
 // A search whose labels reach only a corner of image B quantises only that part of it, and
@@ -226,12 +244,7 @@ TEST(EpipolarCostVolume, Int8CostsAtTheImageCorner) {
   exact.int8 = false;
   const CostVolume c8 = buildEpipolarCostVolume(fa, fb, s);
   const CostVolume c32 = buildEpipolarCostVolume(fa, fb, s, exact);
-  int worst = 0;
-  for (int y = 0; y < roi.height; ++y)
-    for (int x = 0; x < roi.width; ++x)
-      for (int k = 0; k < s.labels(); ++k)
-        worst = std::max(worst, std::abs(c8.at(y, x)[k] - c32.at(y, x)[k]));
-  EXPECT_LE(worst, 1);
+  EXPECT_LE(compareCosts(c8, c32, s).worst, 1);
 }
 
 // The int8 path with scale-adaptive levels of both images (expanding and contracting labels
@@ -248,19 +261,9 @@ TEST(EpipolarCostVolume, Int8CostsMatchFloatCostsWithLevels) {
   const std::vector<ScaledFeatures> la = {{kScale, &fa_small}}, lb = {{kScale, &fb_small}};
   const CostVolume c8 = buildEpipolarCostVolume(fa, fb, s, EpipolarCostOptions(), la, lb);
   const CostVolume c32 = buildEpipolarCostVolume(fa, fb, s, exact, la, lb);
-  int worst = 0, differ = 0, compared = 0;
-  for (int y = 0; y < s.roi.height; ++y)
-    for (int x = 0; x < s.roi.width; ++x) {
-      if (!s.mask.at<uchar>(y, x)) continue;
-      for (int k = 0; k < s.labels(); ++k) {
-        const int d = std::abs(c8.at(y, x)[k] - c32.at(y, x)[k]);
-        worst = std::max(worst, d);
-        differ += d > 0;
-        ++compared;
-      }
-    }
-  EXPECT_LE(worst, 1);
-  EXPECT_LT(differ, compared / 10);
+  const CostDifference diff = compareCosts(c8, c32, s);
+  EXPECT_LE(diff.worst, 1);
+  EXPECT_LT(diff.differ, diff.compared / 10);
 }
 
 // Non-finite features (rays that miss every surface in a synthetic test, a broken upstream
@@ -279,12 +282,7 @@ TEST(EpipolarCostVolume, Int8HandlesNonFiniteFeaturesAsTheFloatPathDoes) {
   exact.int8 = false;
   const CostVolume c8 = buildEpipolarCostVolume(fa, fb, s);
   const CostVolume c32 = buildEpipolarCostVolume(fa, fb, s, exact);
-  int worst = 0;
-  for (int y = 0; y < s.roi.height; ++y)
-    for (int x = 0; x < s.roi.width; ++x)
-      for (int k = 0; k < s.labels(); ++k)
-        worst = std::max(worst, std::abs(c8.at(y, x)[k] - c32.at(y, x)[k]));
-  EXPECT_LE(worst, 1);
+  EXPECT_LE(compareCosts(c8, c32, s).worst, 1);
 }
 
 }  // namespace semantic_flow
