@@ -49,6 +49,16 @@ std::vector<double> parseScales(const std::string& text) {
   return out;
 }
 
+// True for `yes`, false for `no`, an Error naming the option for anything else.
+bool twoWayChoice(const CliArgs& args, const std::string& name, const std::string& yes,
+                  const std::string& no) {
+  const std::string v = args.get(name);
+  if (v != yes && v != no) {
+    throw Error("--" + name + " must be " + yes + " or " + no + " (got '" + v + "')");
+  }
+  return v == yes;
+}
+
 }  // namespace
 
 void addPipelineArguments(CliArgs& args) {
@@ -112,16 +122,9 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
     throw Error("--descriptor must be network or census (got '" + descriptor + "')");
   }
   o.precision = parseFeaturePrecision(args.get("precision"));
-  const std::string cost_precision = args.get("cost-precision");
-  if (cost_precision != "int8" && cost_precision != "fp32") {
-    throw Error("--cost-precision must be int8 or fp32 (got '" + cost_precision + "')");
-  }
-  o.object.cost.int8 = o.background.cost.int8 = cost_precision == "int8";
-  const std::string sift_resolution = args.get("sift-resolution");
-  if (sift_resolution != "input" && sift_resolution != "processing") {
-    throw Error("--sift-resolution must be input or processing (got '" + sift_resolution + "')");
-  }
-  o.sift_at_input_resolution = sift_resolution == "input";
+  o.object.cost.int8 = o.background.cost.int8 =
+      twoWayChoice(args, "cost-precision", "int8", "fp32");
+  o.sift_at_input_resolution = twoWayChoice(args, "sift-resolution", "input", "processing");
   o.processing_scale = args.getDouble("scale");
   o.topk.k = args.getInt("top-k");
   o.topk.coarse_k = std::max(o.topk.coarse_k, o.topk.k);

@@ -30,9 +30,9 @@ namespace detail {
 
 // The pixels `region` of a FeatureMap quantised to q = round(f / scale) in [-127, 127], each
 // vector zero-padded to `stride` (a multiple of 64 bytes); `scale` is max |f| over the region
-// / 127. The first image's vectors are stored offset to unsigned (q + 128, the u8 operand of
-// vpdpbusd); the second image's stay signed and carry `offset_sum` = 128 * sum(q), which
-// removes the offset again:
+// / 127. One side of a dot product is stored offset to unsigned (as_unsigned: q + 128, the u8
+// operand of vpdpbusd; the matcher's first image, the cost volumes' image B); the other stays
+// signed and carries `offset_sum` = 128 * sum(q), which removes the offset again:
 //   sum (q_a + 128) q_b - 128 sum q_b = sum q_a q_b.
 // at() / offsetSum() take the full map's pixel coordinates (inside the region).
 struct QuantizedMap {
@@ -41,8 +41,8 @@ struct QuantizedMap {
   int height = 0;
   int stride = 0;
   float scale = 1.f;
-  bool unsigned_offset = false;  // true for the first image
-  std::vector<uint8_t> data;     // u8 (first) or s8 bit patterns (second)
+  bool unsigned_offset = false;  // stored as q + 128 (u8)
+  std::vector<uint8_t> data;     // u8 (unsigned_offset) or s8 bit patterns
   std::vector<int32_t> offset_sum;
   // Pixels whose feature had a NaN or infinite value (stored as zeros), with kMarkInvalid;
   // empty when there were none.
@@ -61,7 +61,7 @@ struct QuantizedMap {
 // form gave such pixels NaN scores, i.e. "no evidence").
 enum class NonFinite { kThrow, kMarkInvalid };
 
-inline QuantizedMap quantize(const FeatureMap& f, bool as_first, cv::Rect region,
+inline QuantizedMap quantize(const FeatureMap& f, bool as_unsigned, cv::Rect region,
                              NonFinite non_finite = NonFinite::kThrow) {
   region &= cv::Rect(0, 0, f.width, f.height);
   QuantizedMap q;
@@ -70,7 +70,7 @@ inline QuantizedMap quantize(const FeatureMap& f, bool as_first, cv::Rect region
   q.width = region.width;
   q.height = region.height;
   q.stride = (f.dim + 63) / 64 * 64;
-  q.unsigned_offset = as_first;
+  q.unsigned_offset = as_unsigned;
   const size_t n = static_cast<size_t>(q.width) * q.height;
   if (n == 0) return q;
   std::vector<float> row_max(static_cast<size_t>(q.height), 0.f);
@@ -97,9 +97,9 @@ inline QuantizedMap quantize(const FeatureMap& f, bool as_first, cv::Rect region
   const float max_abs = *std::max_element(row_max.begin(), row_max.end());
   q.scale = max_abs > 0.f ? max_abs / 127.f : 1.f;
   const float inv = 1.f / q.scale;
-  // Padding: 128 (the offset zero) in the first map, 0 in the second, so it adds nothing.
-  q.data.assign(n * q.stride, as_first ? 128 : 0);
-  if (!as_first) q.offset_sum.assign(n, 0);
+  // Padding: 128 (the offset zero) in the unsigned map, 0 in the signed one: it adds nothing.
+  q.data.assign(n * q.stride, as_unsigned ? 128 : 0);
+  if (!as_unsigned) q.offset_sum.assign(n, 0);
   cv::parallel_for_(cv::Range(0, q.height), [&](const cv::Range& rows) {
     for (int r = rows.start; r < rows.end; ++r) {
       for (int x = 0; x < q.width; ++x) {
@@ -107,26 +107,25 @@ inline QuantizedMap quantize(const FeatureMap& f, bool as_first, cv::Rect region
         const float* src = f.at(q.x0 + x, q.y0 + r);
         uint8_t* dst = q.data.data() + p * q.stride;
         int32_t sum = 0;
-        bool finite = true;
-        for (int c = 0; c < f.dim; ++c) finite = finite && std::isfinite(src[c]);
-        if (!finite) {
+        // The first pass found every non-finite value; only then is a pixel checked again.
+        if (any_bad && !std::all_of(src, src + f.dim, [](float v) { return std::isfinite(v); })) {
           q.invalid[p] = 1;  // zeros (the padding value) stay in place
           continue;
         }
         for (int c = 0; c < f.dim; ++c) {
           const int v = cvRound(src[c] * inv);  // |v| <= 127 by the choice of scale
           sum += v;
-          dst[c] = static_cast<uint8_t>(as_first ? v + 128 : v);
+          dst[c] = static_cast<uint8_t>(as_unsigned ? v + 128 : v);
         }
-        if (!as_first) q.offset_sum[p] = 128 * sum;
+        if (!as_unsigned) q.offset_sum[p] = 128 * sum;
       }
     }
   });
   return q;
 }
 
-inline QuantizedMap quantize(const FeatureMap& f, bool as_first) {
-  return quantize(f, as_first, cv::Rect(0, 0, f.width, f.height));
+inline QuantizedMap quantize(const FeatureMap& f, bool as_unsigned) {
+  return quantize(f, as_unsigned, cv::Rect(0, 0, f.width, f.height));
 }
 
 // sum_c a[c] * b[c] with a as u8 and b as s8, over `stride` bytes (a multiple of 64).
