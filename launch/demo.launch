@@ -29,7 +29,7 @@
   <!-- the pipeline -->
   <arg name="model" default="$(find semantic_flow)/models/matcher_synthetic.sfnet"/>
   <arg name="descriptor" default="network"/>
-  <arg name="precision" default="bf16"/>
+  <arg name="precision" default="int8"/>
   <arg name="processing_scale" default="1.0"/>
   <arg name="mask_timeout" default="1.0"/>
   <!-- tf: empty (default) scores the camera-only method; fixed_frame:=world gives the nodelet the

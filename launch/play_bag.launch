@@ -35,7 +35,7 @@
   <arg name="start_manager" default="true"/>
   <arg name="model" default="$(find semantic_flow)/models/matcher_synthetic.sfnet"/>
   <arg name="descriptor" default="network"/>
-  <arg name="precision" default="bf16"/>
+  <arg name="precision" default="int8"/>
   <arg name="processing_scale" default="0.5"/>
   <arg name="approximate_sync" default="false"/>
   <arg name="queue_size" default="5"/>

@@ -9,7 +9,7 @@
   <arg name="namespace" default="semantic_flow"/>
   <arg name="model" default="$(find semantic_flow)/models/matcher_synthetic.sfnet"/>
   <arg name="descriptor" default="network"/>
-  <arg name="precision" default="bf16"/>
+  <arg name="precision" default="int8"/>
   <arg name="use_masks" default="true"/>
   <arg name="approximate_sync" default="false"/>
   <arg name="queue_size" default="5"/>

@@ -1,7 +1,9 @@
 #include "semantic_flow/matcher/feature_extractor.h"
 
+#include <algorithm>
 #include <cstring>
 
+#include <ATen/core/dispatch/Dispatcher.h>
 #include <torch/torch.h>
 
 #include "semantic_flow/error.h"
@@ -12,12 +14,74 @@ namespace semantic_flow {
 FeaturePrecision parseFeaturePrecision(const std::string& name) {
   if (name == "fp32") return FeaturePrecision::kFloat32;
   if (name == "bf16") return FeaturePrecision::kBFloat16;
-  throw Error("unknown feature precision '" + name + "' (fp32 or bf16)");
+  if (name == "int8") return FeaturePrecision::kInt8;
+  throw Error("unknown feature precision '" + name + "' (fp32, bf16 or int8)");
 }
 
 const char* toString(FeaturePrecision p) {
-  return p == FeaturePrecision::kBFloat16 ? "bf16" : "fp32";
+  switch (p) {
+    case FeaturePrecision::kBFloat16:
+      return "bf16";
+    case FeaturePrecision::kInt8:
+      return "int8";
+    case FeaturePrecision::kFloat32:
+      break;
+  }
+  return "fp32";
 }
+
+namespace {
+
+// The int8 path calls libtorch's quantised operators through the dispatcher (boxed calls on
+// IValues): their C++ wrappers and the packed-weight class are not in libtorch's public headers.
+c10::OperatorHandle quantizedOp(const char* name, const char* overload) {
+  return c10::Dispatcher::singleton().findSchemaOrThrow(name, overload);
+}
+
+// One int8 convolution: packed per-channel int8 weights with the float bias, and the scale and
+// zero point of its 8-bit output (quint8; zero point 0 after a ReLU, 128 without).
+struct Int8Layer {
+  c10::IValue packed;
+  double out_scale = 1;
+  int64_t out_zero_point = 0;
+  bool relu = true;
+};
+
+std::vector<Int8Layer> packInt8(const std::vector<torch::Tensor>& weights,
+                                const std::vector<torch::Tensor>& biases,
+                                const Int8Calibration& calib, bool last_relu) {
+  const auto& engines = at::globalContext().supportedQEngines();
+  if (std::find(engines.begin(), engines.end(), at::QEngine::ONEDNN) == engines.end()) {
+    throw Error("feature extractor: int8 needs libtorch's oneDNN quantised engine, not built in");
+  }
+  at::globalContext().setQEngine(at::QEngine::ONEDNN);
+  const c10::OperatorHandle prepack = quantizedOp("quantized::conv2d_prepack", "");
+  std::vector<Int8Layer> layers;
+  for (size_t i = 0; i < weights.size(); ++i) {
+    const torch::Tensor w = weights[i].contiguous();
+    const torch::Tensor scales =
+        (w.abs().amax({1, 2, 3}).clamp_min(1e-12) / 127.0).to(torch::kDouble);
+    const torch::Tensor qw = at::quantize_per_channel(
+        w, scales, torch::zeros({w.size(0)}, torch::kLong), 0, torch::kQInt8);
+    std::vector<c10::IValue> stack{qw,
+                                   c10::optional<torch::Tensor>(biases[i].contiguous()),
+                                   c10::List<int64_t>({1, 1}),
+                                   c10::List<int64_t>({0, 0}),
+                                   c10::List<int64_t>({1, 1}),
+                                   int64_t{1}};
+    prepack.callBoxed(&stack);
+    Int8Layer l;
+    l.packed = std::move(stack.at(0));
+    l.relu = i + 1 < weights.size() || last_relu;
+    // After a ReLU the output is >= 0: all 256 levels go to [0, max]; otherwise it is signed.
+    l.out_scale = calib.activation_max[i] / (l.relu ? 255.0 : 127.0);
+    l.out_zero_point = l.relu ? 0 : 128;
+    layers.push_back(std::move(l));
+  }
+  return layers;
+}
+
+}  // namespace
 
 struct FeatureExtractor::Impl {
   FeatureExtractorOptions options;
@@ -25,16 +89,53 @@ struct FeatureExtractor::Impl {
   // Per layer: batch norm folded into the convolution (weights NHWC, in the chosen dtype).
   std::vector<torch::Tensor> weights, biases;
   torch::ScalarType dtype = torch::kFloat;
+  // int8 only: the quantised layers and the input's quantisation scale (zero point 128).
+  std::vector<Int8Layer> int8;
+  double input_scale = 1;
+
+  torch::Tensor forwardFloat(torch::Tensor x) const;
+  torch::Tensor forwardInt8(const torch::Tensor& x) const;
 };
+
+torch::Tensor FeatureExtractor::Impl::forwardFloat(torch::Tensor x) const {
+  // NHWC is oneDNN's native activation layout; the final permute to pixel-major is then free.
+  x = x.to(dtype).contiguous(at::MemoryFormat::ChannelsLast);
+  const int n = config.layers();
+  for (int i = 0; i < n; ++i) {
+    x = torch::conv2d(x, weights[i], biases[i]);
+    if (i + 1 < n || config.last_relu) x = torch::relu_(x);
+  }
+  return x.to(torch::kFloat);
+}
+
+torch::Tensor FeatureExtractor::Impl::forwardInt8(const torch::Tensor& x) const {
+  // Inputs beyond the calibrated range saturate (quantize_per_tensor clamps).
+  torch::Tensor q = at::quantize_per_tensor(x.contiguous(at::MemoryFormat::ChannelsLast),
+                                            input_scale, 128, torch::kQUInt8);
+  static const c10::OperatorHandle conv = quantizedOp("quantized::conv2d", "new");
+  static const c10::OperatorHandle conv_relu = quantizedOp("quantized::conv2d_relu", "new");
+  for (const Int8Layer& l : int8) {
+    std::vector<c10::IValue> stack{q, l.packed, l.out_scale, l.out_zero_point};
+    (l.relu ? conv_relu : conv).callBoxed(&stack);
+    q = stack.at(0).toTensor();
+  }
+  return q.dequantize();
+}
 
 FeatureExtractor::FeatureExtractor(const std::string& model_path, FeatureExtractorOptions options)
     : impl_(std::make_unique<Impl>()) {
   impl_->options = options;
   if (options.threads > 0) torch::set_num_threads(options.threads);
-  FeatureNetwork net = loadFeatureNetwork(model_path);
+  Int8Calibration calibration;
+  FeatureNetwork net = loadFeatureNetwork(model_path, nullptr, &calibration);
   impl_->config = net->config();
   impl_->dtype =
       options.precision == FeaturePrecision::kBFloat16 ? torch::kBFloat16 : torch::kFloat;
+  if (options.precision == FeaturePrecision::kInt8 && calibration.empty()) {
+    throw Error("model file " + model_path +
+                " has no int8 calibration (add one with sf_train --calibrate " + model_path +
+                " --data DIR, or use fp32/bf16)");
+  }
   torch::NoGradGuard no_grad;
   for (int i = 0; i < impl_->config.layers(); ++i) {
     const auto& bn = net->norms()[i];
@@ -43,6 +144,12 @@ FeatureExtractor::FeatureExtractor(const std::string& model_path, FeatureExtract
     const torch::Tensor b = bn->bias - bn->running_mean * scale;
     impl_->weights.push_back(w.to(impl_->dtype).contiguous(at::MemoryFormat::ChannelsLast));
     impl_->biases.push_back(b.to(impl_->dtype).contiguous());
+  }
+  if (options.precision == FeaturePrecision::kInt8) {
+    impl_->int8 = packInt8(impl_->weights, impl_->biases, calibration, impl_->config.last_relu);
+    impl_->input_scale = calibration.input_max / 127.0;
+    impl_->weights.clear();
+    impl_->biases.clear();
   }
 }
 
@@ -66,15 +173,9 @@ const FeatureExtractorOptions& FeatureExtractor::options() const {
 FeatureMap FeatureExtractor::compute(const cv::Mat& image) const {
   torch::NoGradGuard no_grad;
   const int pad = impl_->config.halfWindow();
-  torch::Tensor x = torch::constant_pad_nd(imageToTensor(image), {pad, pad, pad, pad}, 0.0);
-  // NHWC is oneDNN's native activation layout; the final permute to pixel-major is then free.
-  x = x.to(impl_->dtype).contiguous(at::MemoryFormat::ChannelsLast);
-  const int n = impl_->config.layers();
-  for (int i = 0; i < n; ++i) {
-    x = torch::conv2d(x, impl_->weights[i], impl_->biases[i]);
-    if (i + 1 < n || impl_->config.last_relu) x = torch::relu_(x);
-  }
-  const torch::Tensor hwc = x.to(torch::kFloat).squeeze(0).permute({1, 2, 0}).contiguous();
+  const torch::Tensor x = torch::constant_pad_nd(imageToTensor(image), {pad, pad, pad, pad}, 0.0);
+  const torch::Tensor y = impl_->int8.empty() ? impl_->forwardFloat(x) : impl_->forwardInt8(x);
+  const torch::Tensor hwc = y.squeeze(0).permute({1, 2, 0}).contiguous();
   FeatureMap f;
   f.height = static_cast<int>(hwc.size(0));
   f.width = static_cast<int>(hwc.size(1));

@@ -1,5 +1,7 @@
 #include "semantic_flow/matcher/feature_network.h"
 
+#include <algorithm>
+#include <cmath>
 #include <cstdio>
 #include <cstring>
 #include <fstream>
@@ -157,10 +159,88 @@ torch::Tensor imageToTensor(const cv::Mat& image) {
   return t;
 }
 
-void saveFeatureNetwork(const std::string& path, FeatureNetwork& net, const nlohmann::json& info) {
+nlohmann::json Int8Calibration::toJson() const {
+  return {{"input_max", input_max},
+          {"activation_max", activation_max},
+          {"quantile", quantile},
+          {"source", source}};
+}
+
+Int8Calibration Int8Calibration::fromJson(const nlohmann::json& j, int layers) {
+  Int8Calibration c;
+  try {
+    c.input_max = j.at("input_max").get<float>();
+    c.activation_max = j.at("activation_max").get<std::vector<float>>();
+    c.quantile = j.value("quantile", 0.0);
+    c.source = j.value("source", "");
+  } catch (const std::exception& e) {
+    throw Error(std::string("int8 calibration: ") + e.what());
+  }
+  if (static_cast<int>(c.activation_max.size()) != layers) {
+    throw Error("int8 calibration: " + std::to_string(c.activation_max.size()) +
+                " layer ranges for a network of " + std::to_string(layers) + " layers");
+  }
+  for (float v : c.activation_max) {
+    if (!(v > 0) || !std::isfinite(v)) throw Error("int8 calibration: a range is not positive");
+  }
+  if (!(c.input_max > 0) || !std::isfinite(c.input_max)) {
+    throw Error("int8 calibration: the input range is not positive");
+  }
+  return c;
+}
+
+namespace {
+
+// The `quantile` of |t| over (at most ~4M evenly strided samples of) its entries.
+float absQuantile(const torch::Tensor& t, double quantile) {
+  torch::Tensor flat = t.abs().flatten();
+  const int64_t stride = std::max<int64_t>(1, flat.numel() / (int64_t{1} << 22));
+  flat = flat.slice(0, 0, flat.numel(), stride).contiguous();
+  const int64_t k = std::clamp<int64_t>(
+      static_cast<int64_t>(std::ceil(quantile * static_cast<double>(flat.numel()))), 1,
+      flat.numel());
+  return std::get<0>(flat.kthvalue(k)).item<float>();
+}
+
+}  // namespace
+
+Int8Calibration calibrateInt8(FeatureNetwork& net, const std::vector<cv::Mat>& images,
+                              double quantile, const std::string& source) {
+  if (images.empty()) throw Error("int8 calibration: no images");
+  if (!(quantile > 0 && quantile <= 1)) throw Error("int8 calibration: quantile must be in (0, 1]");
+  torch::NoGradGuard no_grad;
+  net->eval();
+  const FeatureNetworkConfig& config = net->config();
+  Int8Calibration c;
+  c.quantile = quantile;
+  c.source = source;
+  c.activation_max.assign(config.layers(), 0.f);
+  const int pad = config.halfWindow();
+  for (const cv::Mat& image : images) {
+    torch::Tensor x = torch::constant_pad_nd(imageToTensor(image), {pad, pad, pad, pad}, 0.0);
+    // The whole input range (it is only 3 channels of a per-image standardised image).
+    c.input_max = std::max(c.input_max, absQuantile(x, 1.0));
+    for (int i = 0; i < config.layers(); ++i) {
+      // Holder copies (shared pointers): forward() is not const.
+      torch::nn::Conv2d conv = net->convs()[i];
+      torch::nn::BatchNorm2d norm = net->norms()[i];
+      x = norm->forward(conv->forward(x));
+      if (i + 1 < config.layers() || config.last_relu) x = torch::relu(x);
+      c.activation_max[i] = std::max(c.activation_max[i], absQuantile(x, quantile));
+    }
+  }
+  // A layer that stayed all zero still needs a valid scale.
+  for (float& v : c.activation_max) v = std::max(v, 1e-6f);
+  c.input_max = std::max(c.input_max, 1e-6f);
+  return c;
+}
+
+void saveFeatureNetwork(const std::string& path, FeatureNetwork& net, const nlohmann::json& info,
+                        const Int8Calibration& calibration) {
   torch::NoGradGuard no_grad;
   nlohmann::json header = net->config().toJson();
   header["info"] = info;
+  if (!calibration.empty()) header["int8_calibration"] = calibration.toJson();
   std::string data;
   nlohmann::json list = nlohmann::json::array();
   for (auto& [name, t] : modelTensors(net)) {
@@ -185,7 +265,8 @@ void saveFeatureNetwork(const std::string& path, FeatureNetwork& net, const nloh
   }
 }
 
-FeatureNetwork loadFeatureNetwork(const std::string& path, nlohmann::json* info) {
+FeatureNetwork loadFeatureNetwork(const std::string& path, nlohmann::json* info,
+                                  Int8Calibration* calibration) {
   std::ifstream in(path, std::ios::binary);
   if (!in) throw Error("model file " + path + " does not exist or cannot be read");
   const auto fail = [&](const std::string& why) {
@@ -244,6 +325,16 @@ FeatureNetwork loadFeatureNetwork(const std::string& path, nlohmann::json* info)
     if (!torch::isfinite(t).all().item<bool>()) throw fail("non-finite values in " + name);
   }
   if (info) *info = header.value("info", nlohmann::json::object());
+  if (calibration) {
+    *calibration = Int8Calibration{};
+    if (header.contains("int8_calibration")) {
+      try {
+        *calibration = Int8Calibration::fromJson(header["int8_calibration"], config.layers());
+      } catch (const Error& e) {
+        throw fail(e.what());
+      }
+    }
+  }
   net->eval();
   return net;
 }

@@ -67,7 +67,7 @@ void addPipelineArguments(CliArgs& args) {
               "matcher weights (default: the committed models/matcher_synthetic.sfnet)", false,
               defaultModelPath())
       .option("descriptor", "network|census", "matching features", false, "network")
-      .option("precision", "fp32|bf16", "network precision", false, "bf16")
+      .option("precision", "fp32|bf16|int8", "network precision", false, "int8")
       .option("cost-precision", "int8|fp32",
               "scores of the epipolar SGM cost volumes (int8: VNNI dot products, ~1 unit off)",
               false, "int8")

@@ -255,7 +255,7 @@ void FlowNodelet::onInit() {
   std::string model, descriptor, precision;
   pnh.param<std::string>("model", model, defaultModelPath());
   pnh.param<std::string>("descriptor", descriptor, "network");
-  pnh.param<std::string>("precision", precision, "bf16");
+  pnh.param<std::string>("precision", precision, "int8");
   if (descriptor == "census") {
     options_.descriptor = Descriptor::kCensus;
   } else {

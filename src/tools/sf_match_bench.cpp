@@ -197,7 +197,7 @@ int main(int argc, char** argv) {
   args.option("fraction", "F", "confident fraction", false, "0.6");
   args.option("crop", "PX", "side of the recall crops (exhaustive search on them)", false, "24");
   args.option("census-window", "WxH", "census window (11x11 gives 128-d vectors)", false, "9x7");
-  args.option("precision", "P", "learned features: fp32 or bf16", false, "fp32");
+  args.option("precision", "P", "learned features: fp32, bf16 or int8", false, "fp32");
   args.option("stride", "N",
               "query every N-th pixel (plus every pixel of the pair's instance/obj_map mask); "
               "aggregation on the same grid",

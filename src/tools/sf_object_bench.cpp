@@ -132,6 +132,7 @@ struct ObjectScore {
   double seconds = 0;
   double gt_median_flow_px = NAN;  // median |ground-truth flow| on the mask
   double gt_outside_window = NAN;  // share of it beyond the matcher's 400x200 window (%)
+  double gt_leaves_image = NAN;    // share of it whose match lies outside image 2 (%)
 };
 
 struct Group {
@@ -216,24 +217,28 @@ FlCount flOnMask(const sf::FlowField& est, const sf::FlowField& gt, const cv::Ma
 }
 
 // Median ground-truth flow length on `mask`, and the share (%) of its pixels whose flow leaves
-// the matcher's search window (the paper's 400x200 at 1242 px, scaled with the width).
-void flowStats(const sf::FlowField& gt, const cv::Mat& mask, double* median_px,
-               double* outside_pct) {
+// the matcher's search window (the paper's 400x200 at 1242 px, scaled with the width) and of
+// those whose match lies outside image 2 (no matcher can see it there).
+void flowStats(const sf::FlowField& gt, const cv::Mat& mask, double* median_px, double* outside_pct,
+               double* leaves_pct) {
   const double rx = 200.0 * gt.size().width / 1242.0, ry = 100.0 * gt.size().width / 1242.0;
   std::vector<double> len;
-  long long outside = 0;
+  long long outside = 0, leaves = 0;
   for (int y = 0; y < mask.rows; ++y) {
     for (int x = 0; x < mask.cols; ++x) {
       if (!mask.at<uchar>(y, x) || !gt.valid.at<uchar>(y, x)) continue;
       const cv::Vec2f f = gt.flow.at<cv::Vec2f>(y, x);
       len.push_back(std::hypot(f[0], f[1]));
       outside += std::abs(f[0]) > rx || std::abs(f[1]) > ry;
+      const float x2 = x + f[0], y2 = y + f[1];
+      leaves += !(x2 >= 0 && y2 >= 0 && x2 <= mask.cols - 1 && y2 <= mask.rows - 1);
     }
   }
   if (len.empty()) return;
   std::nth_element(len.begin(), len.begin() + len.size() / 2, len.end());
   *median_px = len[len.size() / 2];
   *outside_pct = 100.0 * outside / len.size();
+  *leaves_pct = 100.0 * leaves / len.size();
 }
 
 struct PairInput {
@@ -292,7 +297,7 @@ std::vector<ObjectScore> scorePair(const PairInput& in, const sf::PipelineResult
       if (rep.status == "fallback") s.reason = reasonClass(rep.status_text);
     }
     s.gt_pixels = cv::countNonZero(mask & in.occ.valid);
-    flowStats(in.occ, mask, &s.gt_median_flow_px, &s.gt_outside_window);
+    flowStats(in.occ, mask, &s.gt_median_flow_px, &s.gt_outside_window, &s.gt_leaves_image);
     s.semi_occ = flOnMask(r.objects_semi_dense, in.occ, mask);
     s.semi_noc = flOnMask(r.objects_semi_dense, in.noc, mask);
     s.dense_occ = flOnMask(r.flow, in.occ, mask);
@@ -356,15 +361,15 @@ void printSetting(const SettingResult& res, bool per_object) {
       res.frames ? res.frame_seconds / res.frames : NAN, res.frames);
   if (!per_object) return;
   std::printf(
-      "| pair | id | state | px | GT flow median px | beyond window %% | status | F err px "
-      "| semi Fl occ | semi px | dense Fl occ | s | status text |\n"
-      "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+      "| pair | id | state | px | GT flow median px | beyond window %% | leaves image %% | status "
+      "| F err px | semi Fl occ | semi px | dense Fl occ | s | status text |\n"
+      "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
   for (const ObjectScore& s : res.objects) {
     std::printf(
-        "| %s | %d | %s | %d | %.1f | %.1f | %s | %.2f | %.1f | %lld | %.1f | %.2f | %s |\n",
+        "| %s | %d | %s | %d | %.1f | %.1f | %.1f | %s | %.2f | %.1f | %lld | %.1f | %.2f | %s |\n",
         s.pair.c_str(), s.truth.id, s.truth.parked ? "parked" : "moving", s.truth.pixels,
-        s.gt_median_flow_px, s.gt_outside_window, s.status.c_str(), s.f_error_px, s.semi_occ.fl(),
-        s.semi_occ.pixels, s.dense_occ.fl(), s.seconds, s.status_text.c_str());
+        s.gt_median_flow_px, s.gt_outside_window, s.gt_leaves_image, s.status.c_str(), s.f_error_px,
+        s.semi_occ.fl(), s.semi_occ.pixels, s.dense_occ.fl(), s.seconds, s.status_text.c_str());
   }
 }
 

@@ -108,9 +108,16 @@ int evaluate(const sf::CliArgs& args) {
   };
   std::vector<sf::FeaturePrecision> precisions{sf::FeaturePrecision::kFloat32,
                                                sf::FeaturePrecision::kBFloat16};
+  {
+    sf::Int8Calibration calibration;
+    sf::loadFeatureNetwork(model, nullptr, &calibration);
+    if (!calibration.empty()) precisions.push_back(sf::FeaturePrecision::kInt8);
+  }
   std::vector<Stat> stats(precisions.size());
-  double err2 = 0, norm2 = 0;
-  long agree = 0, agree_n = 0;
+  // Per reduced precision: squared feature error and norm against fp32, same-argmax counts.
+  std::vector<double> err2(precisions.size()), norm2(precisions.size());
+  std::vector<long> agree(precisions.size());
+  long agree_n = 0;
   std::vector<sf::FeatureExtractor> extractors;
   for (auto p : precisions) {
     sf::FeatureExtractorOptions o;
@@ -156,12 +163,14 @@ int evaluate(const sf::CliArgs& args) {
         }
       }
     }
-    for (size_t i = 0; i < fa[0].data.size(); ++i) {
-      const double e = fa[1].data[i] - fa[0].data[i];
-      err2 += e * e;
-      norm2 += double(fa[0].data[i]) * fa[0].data[i];
+    for (size_t k = 1; k < precisions.size(); ++k) {
+      for (size_t i = 0; i < fa[0].data.size(); ++i) {
+        const double e = fa[k].data[i] - fa[0].data[i];
+        err2[k] += e * e;
+        norm2[k] += double(fa[0].data[i]) * fa[0].data[i];
+      }
+      for (size_t i = 0; i < best[0].size(); ++i) agree[k] += best[0][i] == best[k][i];
     }
-    for (size_t i = 0; i < best[0].size(); ++i) agree += best[0][i] == best[1][i];
     agree_n += static_cast<long>(best[0].size());
   }
   std::printf("model %s, %zu pairs (%dx%d), range %d, %d threads\n", model.c_str(), pairs.size(),
@@ -176,8 +185,59 @@ int evaluate(const sf::CliArgs& args) {
         sf::toString(precisions[k]), s[s.size() / 2], s.size(), s.front(),
         100.0 * stats[k].ok_h / stats[k].n, 100.0 * stats[k].ok_v / stats[k].n, stats[k].n);
   }
-  std::printf("bf16 vs fp32: relative L2 feature error %.2e, same argmax %.2f %%\n",
-              std::sqrt(err2 / norm2), 100.0 * agree / agree_n);
+  for (size_t k = 1; k < precisions.size(); ++k) {
+    std::printf("%s vs fp32: relative L2 feature error %.2e, same argmax %.2f %%\n",
+                sf::toString(precisions[k]), std::sqrt(err2[k] / norm2[k]),
+                100.0 * agree[k] / agree_n);
+  }
+  if (precisions.size() < 3) std::printf("int8: the model has no int8 calibration\n");
+  return 0;
+}
+
+// Both images of `count` pairs spread evenly over the folders' pairs: the int8 calibration set.
+std::vector<cv::Mat> calibrationImages(const std::vector<std::string>& dirs, int count) {
+  std::vector<sf::KittiPair> pairs;
+  for (const auto& d : dirs) {
+    const auto more = sf::listKittiPairs(d);
+    pairs.insert(pairs.end(), more.begin(), more.end());
+  }
+  if (pairs.empty() || count < 1) throw sf::Error("int8 calibration: no image pairs in --data");
+  std::vector<cv::Mat> images;
+  const size_t n = std::min(pairs.size(), static_cast<size_t>(count));
+  for (size_t i = 0; i < n; ++i) {
+    const sf::KittiPair& p = pairs[i * pairs.size() / n];
+    for (const std::string& f : {p.image1, p.image2}) {
+      cv::Mat m = cv::imread(f, cv::IMREAD_COLOR);
+      if (m.empty()) throw sf::Error("int8 calibration: cannot read " + f);
+      images.push_back(std::move(m));
+    }
+  }
+  return images;
+}
+
+std::string calibrationSource(const std::vector<std::string>& dirs, size_t images) {
+  std::string s = std::to_string(images) + " images of";
+  for (const auto& d : dirs) s += " " + d;
+  return s;
+}
+
+// --calibrate: measures the int8 ranges of an existing model and rewrites its header.
+int calibrate(const sf::CliArgs& args, const std::vector<std::string>& data_dirs) {
+  const std::string model = args.get("calibrate");
+  nlohmann::json info;
+  sf::FeatureNetwork net = sf::loadFeatureNetwork(model, &info);
+  const std::vector<cv::Mat> images =
+      calibrationImages(data_dirs, args.getInt("calibration-pairs"));
+  const auto t0 = Clock::now();
+  const sf::Int8Calibration c =
+      sf::calibrateInt8(net, images, args.getDouble("calibration-quantile"),
+                        calibrationSource(data_dirs, images.size()));
+  sf::saveFeatureNetwork(model, net, info, c);
+  std::printf("sf_train: int8 calibration of %s from %s (quantile %g) in %.1f s: input %.3f,",
+              model.c_str(), c.source.c_str(), c.quantile,
+              std::chrono::duration<double>(Clock::now() - t0).count(), c.input_max);
+  for (float v : c.activation_max) std::printf(" %.3f", v);
+  std::printf("\n");
   return 0;
 }
 
@@ -188,9 +248,13 @@ int run(int argc, char** argv) {
 
   sf::CliArgs args("sf_train", "Trains the siamese matching network on KITTI-layout folders.");
   args.option("data", "DIR", "training folder with GT flow (repeat or comma-separate)")
-      .option("val", "DIR", "held-out validation folder(s), comma-separated", true)
+      .option("val", "DIR", "held-out validation folder(s), comma-separated (training, --evaluate)")
       .option("out", "FILE", "model file, rewritten at every checkpoint")
       .option("evaluate", "MODEL", "instead of training: full-image inference check on --val")
+      .option("calibrate", "MODEL",
+              "instead of training: measure the int8 ranges on --data and write them into MODEL")
+      .option("calibration-pairs", "N", "pairs (both images) of the int8 calibration", false, "4")
+      .option("calibration-quantile", "Q", "quantile of |activation| kept by int8", false, "0.9999")
       .option("eval-pairs", "N", "pairs used by --evaluate", false, "5")
       .option("iterations", "N", "iterations (the LR schedule spans them)", false, "20000")
       .option("seed", "S", "seed of initialisation and sampling", false, "1")
@@ -215,10 +279,18 @@ int run(int argc, char** argv) {
       .flag("no-channels-last", "NCHW instead of NHWC activations");
   if (!args.parse(static_cast<int>(cargv.size()), cargv.data())) return 0;
   if (args.has("evaluate")) {
+    if (!args.has("val")) throw sf::Error("--evaluate needs --val");
     torch::set_num_threads(args.getInt("threads"));
     return evaluate(args);
   }
-  if (!args.has("data") || !args.has("out")) throw sf::Error("--data and --out are required");
+  if (args.has("calibrate")) {
+    if (!args.has("data")) throw sf::Error("--calibrate needs --data (the calibration images)");
+    torch::set_num_threads(args.getInt("threads"));
+    return calibrate(args, splitList(args.get("data")));
+  }
+  if (!args.has("data") || !args.has("out") || !args.has("val")) {
+    throw sf::Error("--data, --val and --out are required");
+  }
 
   std::string command;
   for (int i = 0; i < argc; ++i) command += (i ? " " : "") + std::string(argv[i]);
@@ -293,7 +365,18 @@ int run(int argc, char** argv) {
                            {"history", history},
                            {"command", command},
                            {"final", final_save}};
-    sf::saveFeatureNetwork(out, trainer.network(), info);
+    // The final model gets its int8 ranges (fp32 passes over a few full training images:
+    // seconds, too slow for every checkpoint).
+    sf::Int8Calibration calibration;
+    if (final_save) {
+      const std::vector<cv::Mat> images =
+          calibrationImages(data_dirs, args.getInt("calibration-pairs"));
+      calibration =
+          sf::calibrateInt8(trainer.network(), images, args.getDouble("calibration-quantile"),
+                            calibrationSource(data_dirs, images.size()));
+      trainer.network()->train();
+    }
+    sf::saveFeatureNetwork(out, trainer.network(), info, calibration);
     trainer.saveCheckpoint(ckpt, info);
   };
   double loss_avg = 0;

@@ -279,3 +279,96 @@ TEST(MatcherNetwork, ModelFileRoundTripAndBadFiles) {
   std::remove(bad.c_str());
   std::remove(path.c_str());
 }
+
+// int8 inference: per-channel weights and calibrated per-tensor activations give features close
+// to fp32's; the calibration round-trips through the model file, and a model without one (or
+// with a broken one) is refused with a message that says what to do.
+TEST(MatcherNetwork, Int8InferenceAgreesWithFp32AndNeedsACalibration) {
+  torch::set_num_threads(1);
+  for (bool last_relu : {true, false}) {
+    SCOPED_TRACE(last_relu ? "last ReLU" : "no last ReLU");
+    sf::FeatureNetwork net = randomNetwork(last_relu);
+    {
+      // He-initialised weights keep the image's signal through the 9 layers (torch's default
+      // init shrinks it ~2.5x per layer, leaving features that are mostly the BN offsets).
+      torch::NoGradGuard g;
+      for (const auto& conv : net->convs()) {
+        const double fan_in = static_cast<double>(conv->weight[0].numel());
+        conv->weight.normal_(0, std::sqrt(2.0 / fan_in));
+      }
+    }
+    const ShiftedPair p = shiftedPair(64, 40, 3, 1, 21);
+    const sf::Int8Calibration calib = sf::calibrateInt8(net, {p.a, p.b}, 0.9999, "test images");
+    ASSERT_EQ(calib.activation_max.size(), 9u);
+    const std::string path = tempPath("int8.sfnet");
+    sf::saveFeatureNetwork(path, net, {{"purpose", "test"}}, calib);
+    sf::Int8Calibration back;
+    sf::loadFeatureNetwork(path, nullptr, &back);
+    EXPECT_EQ(back.activation_max, calib.activation_max);
+    EXPECT_EQ(back.input_max, calib.input_max);
+    EXPECT_EQ(back.source, "test images");
+
+    sf::FeatureExtractorOptions o;
+    o.precision = sf::FeaturePrecision::kInt8;
+    const sf::FeatureMap q = sf::FeatureExtractor(path, o).compute(p.b);
+    const sf::FeatureMap f = sf::FeatureExtractor(path).compute(p.b);
+    ASSERT_EQ(q.width, 64);
+    ASSERT_EQ(q.height, 40);
+    ASSERT_EQ(q.data.size(), f.data.size());
+    // The error relative to the features' variation over the image (their per-channel mean
+    // removed): a random network's features carry a large image-independent offset.
+    std::vector<double> mean(f.dim, 0.0);
+    for (size_t i = 0; i < f.data.size(); ++i) mean[i % f.dim] += f.data[i];
+    for (double& m : mean) m /= static_cast<double>(f.width) * f.height;
+    double err = 0, norm = 0;
+    float min_value = 0;
+    for (size_t i = 0; i < f.data.size(); ++i) {
+      err += (q.data[i] - f.data[i]) * (q.data[i] - f.data[i]);
+      norm += (f.data[i] - mean[i % f.dim]) * (f.data[i] - mean[i % f.dim]);
+      min_value = std::min(min_value, q.data[i]);
+    }
+    // 8-bit activations through 9 layers of a random network: ~13 % of the variation (a planted
+    // bug, the input's zero point at 0 instead of 128, gives ~100 %).
+    EXPECT_LT(std::sqrt(err / norm), 0.25);
+    EXPECT_GT(std::sqrt(err / norm), 1e-4);  // it really is a different path
+    // Without the last ReLU the int8 output keeps its negative values.
+    if (last_relu) {
+      EXPECT_EQ(min_value, 0.f);
+    } else {
+      EXPECT_LT(min_value, 0.f);
+    }
+
+    // No calibration: int8 is refused, fp32 still works.
+    const std::string plain = tempPath("no_calibration.sfnet");
+    sf::saveFeatureNetwork(plain, net);
+    try {
+      sf::FeatureExtractor unused(plain, o);
+      FAIL() << "int8 without a calibration";
+    } catch (const sf::Error& e) {
+      EXPECT_NE(std::string(e.what()).find("no int8 calibration"), std::string::npos) << e.what();
+      EXPECT_NE(std::string(e.what()).find("sf_train --calibrate"), std::string::npos);
+    }
+    EXPECT_NO_THROW(sf::FeatureExtractor(plain).compute(p.a));
+    // A calibration with the wrong number of layers or a non-positive range.
+    std::string text = readAll(path);
+    const size_t at = text.find("\"activation_max\":[");
+    ASSERT_NE(at, std::string::npos);
+    const size_t comma = text.find(',', at);
+    std::string short_list = text;
+    short_list.erase(at + 18, comma - (at + 18) + 1);  // drop the first range
+    writeAll(plain, short_list);
+    try {
+      sf::Int8Calibration c;
+      sf::loadFeatureNetwork(plain, nullptr, &c);
+      FAIL() << "calibration of 8 layers accepted";
+    } catch (const sf::Error& e) {
+      EXPECT_NE(std::string(e.what()).find("8 layer ranges"), std::string::npos) << e.what();
+    }
+    std::string negative = text;
+    negative.insert(at + 18, "-");
+    writeAll(plain, negative);
+    EXPECT_THROW(sf::FeatureExtractor(plain, o), sf::Error);
+    std::remove(plain.c_str());
+    std::remove(path.c_str());
+  }
+}

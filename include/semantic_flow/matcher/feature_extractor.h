@@ -5,9 +5,12 @@
 // same fill the training strips get beyond the image border), so the valid convolutions give
 // exactly one 128-d feature per image pixel.
 //
-// Batch norm is folded into the convolutions at load time. Precisions: fp32, and bf16
-// (weights and activations in bfloat16 on oneDNN's AVX-512 BF16 kernels, features returned as
-// float; ~2x faster, agreement measured in the README).
+// Batch norm is folded into the convolutions at load time. Precisions: fp32; bf16 (weights and
+// activations in bfloat16 on oneDNN's AVX-512 BF16 kernels, features returned as float; ~2x
+// faster); int8 (post-training static quantisation on oneDNN's quantised engine: weights
+// per output channel, activations per tensor with the ranges of the model file's
+// int8_calibration, bias and the final dequantisation in float; VNNI kernels, another ~2x).
+// Agreement with fp32 and the accuracy cost are measured in the README's model card.
 #include <memory>
 #include <string>
 #include <vector>
@@ -22,8 +25,8 @@ namespace semantic_flow {
 // so matching reads one cache-line run per candidate), is shared with the matching stages and
 // lives in feature_map.h so they need no torch headers.
 
-enum class FeaturePrecision { kFloat32, kBFloat16 };
-// "fp32" / "bf16"; throws semantic_flow::Error on anything else.
+enum class FeaturePrecision { kFloat32, kBFloat16, kInt8 };
+// "fp32" / "bf16" / "int8"; throws semantic_flow::Error on anything else.
 FeaturePrecision parseFeaturePrecision(const std::string& name);
 const char* toString(FeaturePrecision p);
 
@@ -35,7 +38,8 @@ struct FeatureExtractorOptions {
 class FeatureExtractor {
  public:
   // Loads a model file (see feature_network.h); throws semantic_flow::Error when it is
-  // missing, corrupt or incompatible.
+  // missing, corrupt or incompatible, and for int8 when it has no int8 calibration or this
+  // libtorch lacks oneDNN's quantised engine.
   explicit FeatureExtractor(const std::string& model_path, FeatureExtractorOptions options = {});
   ~FeatureExtractor();
   FeatureExtractor(FeatureExtractor&&) noexcept;

@@ -71,12 +71,38 @@ cv::Mat toBgr8(const cv::Mat& image);
 // 1 x 3 x H x W float tensor of the normalised image (unpadded).
 torch::Tensor imageToTensor(const cv::Mat& image);
 
+// Post-training static int8 quantisation (the int8 inference path) needs the range of every
+// layer's input before the network runs: oneDNN's int8 convolutions write 8-bit outputs with a
+// scale fixed in advance. The ranges are measured once on calibration images and kept in the
+// model file's header ("int8_calibration"), as PyTorch's static quantisation keeps them in the
+// quantised model.
+struct Int8Calibration {
+  float input_max = 0.f;              // range of the normalised input image, |x|
+  std::vector<float> activation_max;  // per layer: range of its output (after BN and ReLU)
+  double quantile = 0;                // the quantile of |activation| taken as the range
+  std::string source;                 // what the ranges were measured on
+  bool empty() const { return activation_max.empty(); }
+  nlohmann::json toJson() const;
+  // Throws semantic_flow::Error unless it has `layers` finite positive ranges.
+  static Int8Calibration fromJson(const nlohmann::json& j, int layers);
+};
+
+// Measures the ranges with fp32 forward passes over the images, padded as FeatureExtractor
+// pads them. A quantile below 1 ignores the rare extreme activations that would otherwise
+// stretch the 8-bit grid (measured in the README's model card).
+Int8Calibration calibrateInt8(FeatureNetwork& net, const std::vector<cv::Mat>& images,
+                              double quantile, const std::string& source);
+
 // Saves weights, batch-norm statistics and the header; `info` is free-form training metadata
-// (data, iterations, validation figures) kept in the header. Writes atomically (temp + rename).
+// (data, iterations, validation figures) kept in the header, `calibration` the int8 ranges (not
+// written when empty). Writes atomically (temp + rename).
 void saveFeatureNetwork(const std::string& path, FeatureNetwork& net,
-                        const nlohmann::json& info = nlohmann::json::object());
+                        const nlohmann::json& info = nlohmann::json::object(),
+                        const Int8Calibration& calibration = {});
 // Loads a model file; throws semantic_flow::Error on a missing, corrupt or incompatible file.
-// `info`, when given, receives the header's training metadata.
-FeatureNetwork loadFeatureNetwork(const std::string& path, nlohmann::json* info = nullptr);
+// `info`, when given, receives the header's training metadata, `calibration` the int8 ranges
+// (left empty when the file has none).
+FeatureNetwork loadFeatureNetwork(const std::string& path, nlohmann::json* info = nullptr,
+                                  Int8Calibration* calibration = nullptr);
 
 }  // namespace semantic_flow

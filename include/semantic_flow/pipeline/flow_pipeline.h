@@ -36,7 +36,7 @@ enum class Descriptor { kNetwork, kCensus };
 struct PipelineOptions {
   Descriptor descriptor = Descriptor::kNetwork;
   std::string model_path;  // the network's weights (models/*.sfnet); required for kNetwork
-  FeaturePrecision precision = FeaturePrecision::kBFloat16;
+  FeaturePrecision precision = FeaturePrecision::kInt8;
   // The pipeline runs at this scale of the input (masks nearest-neighbour, K scaled) and
   // returns flow at the input size. 1 = the paper's full resolution.
   double processing_scale = 1.0;
