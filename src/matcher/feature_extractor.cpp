@@ -94,7 +94,7 @@ struct FeatureExtractor::Impl {
   double input_scale = 1;
 
   torch::Tensor forwardFloat(torch::Tensor x) const;
-  torch::Tensor forwardInt8(const torch::Tensor& x) const;
+  torch::Tensor forwardInt8(const torch::Tensor& x) const;  // quint8, NHWC
 };
 
 torch::Tensor FeatureExtractor::Impl::forwardFloat(torch::Tensor x) const {
@@ -119,7 +119,7 @@ torch::Tensor FeatureExtractor::Impl::forwardInt8(const torch::Tensor& x) const 
     (l.relu ? conv_relu : conv).callBoxed(&stack);
     q = stack.at(0).toTensor();
   }
-  return q.dequantize();
+  return q;
 }
 
 FeatureExtractor::FeatureExtractor(const std::string& model_path, FeatureExtractorOptions options)
@@ -174,8 +174,11 @@ FeatureMap FeatureExtractor::compute(const cv::Mat& image) const {
   torch::NoGradGuard no_grad;
   const int pad = impl_->config.halfWindow();
   const torch::Tensor x = torch::constant_pad_nd(imageToTensor(image), {pad, pad, pad, pad}, 0.0);
-  const torch::Tensor y = impl_->int8.empty() ? impl_->forwardFloat(x) : impl_->forwardInt8(x);
-  const torch::Tensor hwc = y.squeeze(0).permute({1, 2, 0}).contiguous();
+  const bool int8 = !impl_->int8.empty();
+  const torch::Tensor y = int8 ? impl_->forwardInt8(x) : impl_->forwardFloat(x);
+  // Pixel-major; free for the NHWC outputs. The int8 path's quint8 output is dequantised here:
+  // torch's dequantize() is a scalar loop, ~10x slower than this one over the raw bytes.
+  const torch::Tensor hwc = (int8 ? y.int_repr() : y).squeeze(0).permute({1, 2, 0}).contiguous();
   FeatureMap f;
   f.height = static_cast<int>(hwc.size(0));
   f.width = static_cast<int>(hwc.size(1));
@@ -184,7 +187,14 @@ FeatureMap FeatureExtractor::compute(const cv::Mat& image) const {
     throw Error("feature extractor: output size differs from the image's (internal error)");
   }
   f.data.resize(static_cast<size_t>(hwc.numel()));
-  std::memcpy(f.data.data(), hwc.data_ptr<float>(), f.data.size() * sizeof(float));
+  if (int8) {
+    const float scale = static_cast<float>(y.q_scale());
+    const int zero_point = static_cast<int>(y.q_zero_point());
+    const uint8_t* src = hwc.data_ptr<uint8_t>();
+    for (size_t i = 0; i < f.data.size(); ++i) f.data[i] = (src[i] - zero_point) * scale;
+  } else {
+    std::memcpy(f.data.data(), hwc.data_ptr<float>(), f.data.size() * sizeof(float));
+  }
   return f;
 }
 

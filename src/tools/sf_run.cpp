@@ -33,6 +33,11 @@ nlohmann::json reportJson(const sf::PipelineResult& r) {
   j["seconds"] = {{"features", r.seconds.features},           {"matching", r.seconds.matching},
                   {"background", r.seconds.background},       {"objects", r.seconds.objects},
                   {"interpolation", r.seconds.interpolation}, {"total", r.seconds.total}};
+  const auto& bg = r.seconds.background_parts;
+  j["seconds"]["background_parts"] = {{"sift", bg.sift},
+                                      {"sgm", bg.sgm},
+                                      {"extrapolation", bg.extrapolation},
+                                      {"slanted_planes", bg.slanted_planes}};
   for (const auto& o : r.objects) {
     nlohmann::json e;
     e["instance_id"] = o.instance_id;
