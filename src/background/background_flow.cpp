@@ -70,6 +70,11 @@ std::vector<float> omegaSteps(std::vector<double> gs, std::vector<double> deltas
   if (gs.empty() || deltas.empty()) throw Error("omegaSteps: no inliers or pixels");
   double lo = std::min(percentile(gs, o.range_low_percentile), 0.0);
   double hi = std::max(percentile(gs, o.range_high_percentile), 0.0);
+  if (o.one_sided_range) {
+    const double median = percentile(gs, 0.5);
+    if (median > 0) lo = 0;
+    if (median < 0) hi = 0;
+  }
   // Widen away from g = 0 on the side(s) with motion, then by the pixel margin.
   lo *= o.range_high_factor;
   hi *= o.range_high_factor;
@@ -348,13 +353,72 @@ cv::Mat extrapolateOmega(const cv::Mat& omega, const cv::Mat& delta, const cv::M
   return out;
 }
 
+namespace {
+
+struct CheckScores {
+  double median_a = NAN, median_b = NAN;  // px
+  int n = 0;
+};
+
+// Median symmetric epipolar distance of the valid background matches under F_a and F_b (an even
+// subsample of at most max_n).
+CheckScores scoreOnMatches(const FlowField& m, const cv::Mat& foreground,
+                           const Eigen::Matrix3d& F_a, const Eigen::Matrix3d& F_b, int max_n) {
+  std::vector<Eigen::Vector2d> a, b;
+  for (int y = 0; y < m.flow.rows; ++y) {
+    const uchar* v = m.valid.ptr<uchar>(y);
+    const uchar* fg = foreground.empty() ? nullptr : foreground.ptr<uchar>(y);
+    const cv::Vec2f* f = m.flow.ptr<cv::Vec2f>(y);
+    for (int x = 0; x < m.flow.cols; ++x) {
+      if (!v[x] || (fg && fg[x]) || !std::isfinite(f[x][0]) || !std::isfinite(f[x][1])) continue;
+      a.emplace_back(x, y);
+      b.emplace_back(x + f[x][0], y + f[x][1]);
+    }
+  }
+  CheckScores c;
+  if (a.empty()) return c;
+  if (max_n > 0 && a.size() > static_cast<size_t>(max_n)) {
+    std::vector<Eigen::Vector2d> sa, sb;
+    for (int i = 0; i < max_n; ++i) {
+      const size_t k = static_cast<size_t>(i) * a.size() / max_n;
+      sa.push_back(a[k]);
+      sb.push_back(b[k]);
+    }
+    a.swap(sa);
+    b.swap(sb);
+  }
+  auto median = [&](const Eigen::Matrix3d& F) {
+    std::vector<double> e = squaredEpipolarErrors(F, a, b);
+    std::nth_element(e.begin(), e.begin() + static_cast<std::ptrdiff_t>(e.size() / 2), e.end());
+    return std::sqrt(e[e.size() / 2]);
+  };
+  c.n = static_cast<int>(a.size());
+  c.median_a = median(F_a);
+  c.median_b = median(F_b);
+  return c;
+}
+
+std::string checkText(const BackgroundFlowResult& r) {
+  std::ostringstream t;
+  t.precision(3);
+  t << " (chosen on " << r.check_matches << " network matches: median " << r.check_median_F_px
+    << " px under F, " << r.check_median_E_px << " under E)";
+  return t.str();
+}
+
+}  // namespace
+
 BackgroundFlowResult estimateBackgroundFlow(const cv::Mat& image1, const cv::Mat& image2,
                                             const FeatureMap& f1, const FeatureMap& f2,
                                             const cv::Mat& foreground, const Eigen::Matrix3d& K,
                                             bool intrinsics_known, const BackgroundFlowOptions& o,
                                             const Eigen::Matrix3d* prior_F,
-                                            const SiftSource* sift_source) {
+                                            const SiftSource* sift_source,
+                                            const FlowField* check_matches) {
   const cv::Size size = image1.size();
+  if (check_matches && check_matches->size() != size) {
+    throw Error("estimateBackgroundFlow: check_matches must have the image's size");
+  }
   if (image1.empty() || image2.size() != size) {
     throw Error("estimateBackgroundFlow: the two images must be non-empty and of one size");
   }
@@ -397,7 +461,19 @@ BackgroundFlowResult estimateBackgroundFlow(const cv::Mat& image1, const cv::Mat
   r.essential = geo.essential;
   r.seconds.matching = geo.seconds;
 
-  const bool use_e = o.flow_from_essential && r.has_essential && r.essential.ok();
+  const bool e_ok = r.has_essential && r.essential.ok();
+  bool use_e = e_ok && o.geometry == BackgroundFlowOptions::Geometry::kEssential;
+  if (e_ok && r.fit.ok() && o.geometry == BackgroundFlowOptions::Geometry::kBestOnMatches &&
+      check_matches) {
+    const Eigen::Matrix3d F_e = fundamentalFromEssential(r.essential.E, K, K);
+    const CheckScores c =
+        scoreOnMatches(*check_matches, foreground, r.fit.F, F_e, o.check_max_matches);
+    r.check_matches = c.n;
+    r.check_median_F_px = c.median_a;
+    r.check_median_E_px = c.median_b;
+    use_e = c.n > 0 && c.median_b < c.median_a;
+  }
+  r.used_essential = use_e;
   // The prior stands in for a failed SIFT estimate (before the homography: a prior with a
   // translation says there is depth to estimate).
   const bool use_prior = !r.fit.ok() && !use_e && have_prior;
@@ -533,7 +609,8 @@ BackgroundFlowResult estimateBackgroundFlow(const cv::Mat& image1, const cv::Mat
          << " SIFT matches on its lines; epipole (";
   } else {
     text << "ok: " << (use_e ? "E" : "F")
-         << (r.fit.from_prior && !use_e ? " (prior ranked best)" : "") << " from "
+         << (r.fit.from_prior && !use_e ? " (prior ranked best)" : "")
+         << (r.check_matches > 0 ? checkText(r) : std::string()) << " from "
          << (use_e ? r.essential.num_inliers : r.fit.num_inliers) << "/" << p1.size()
          << " SIFT matches; epipole (";
   }

@@ -313,7 +313,8 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
   const BackgroundFlowResult bg = estimateBackgroundFlow(
       a.image, b.image, a.features, b.features, foreground, a.K, a.intrinsics_known,
       background_opts, &prior_F,
-      options_.sift_at_input_resolution && !a.input.empty() ? &sift_input : nullptr);
+      options_.sift_at_input_resolution && !a.input.empty() ? &sift_input : nullptr,
+      &confident.matches);
   out.seconds.background = since(t0);
   out.seconds.background_parts = {bg.seconds.matching, bg.seconds.sgm, bg.seconds.extrapolation,
                                   bg.seconds.slanted_planes};

@@ -71,6 +71,10 @@ void addPipelineArguments(CliArgs& args) {
       .option("cost-precision", "int8|fp32",
               "scores of the epipolar SGM cost volumes (int8: VNNI dot products, ~1 unit off)",
               false, "int8")
+      .option("background-geometry", "F|E|best",
+              "background epipolar geometry: the 8-point F, the 5-point E (K known), or the one "
+              "the confident network matches agree with better",
+              false, "best")
       .option("sift-resolution", "input|processing",
               "background SIFT on the input images or on the reduced ones (with --scale < 1)",
               false, "input")
@@ -125,6 +129,17 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   o.object.cost.int8 = o.background.cost.int8 =
       twoWayChoice(args, "cost-precision", "int8", "fp32");
   o.sift_at_input_resolution = twoWayChoice(args, "sift-resolution", "input", "processing");
+  const std::string geometry = args.get("background-geometry");
+  using Geometry = BackgroundFlowOptions::Geometry;
+  if (geometry == "F") {
+    o.background.geometry = Geometry::kFundamental;
+  } else if (geometry == "E") {
+    o.background.geometry = Geometry::kEssential;
+  } else if (geometry == "best") {
+    o.background.geometry = Geometry::kBestOnMatches;
+  } else {
+    throw Error("--background-geometry must be F, E or best (got '" + geometry + "')");
+  }
   o.processing_scale = args.getDouble("scale");
   o.topk.k = args.getInt("top-k");
   o.topk.coarse_k = std::max(o.topk.coarse_k, o.topk.k);

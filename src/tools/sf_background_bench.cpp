@@ -101,7 +101,9 @@ int runSet(const sf::CliArgs& args, const Features& feats, double cost_per_score
   const int max_pairs = args.getInt("max-pairs");
   sf::BackgroundFlowOptions o;
   o.cost.cost_per_score = static_cast<float>(cost_per_score);
-  o.flow_from_essential = args.getFlag("use-essential");
+  // No network matches here to choose with: F unless E is asked for.
+  o.geometry = args.getFlag("use-essential") ? sf::BackgroundFlowOptions::Geometry::kEssential
+                                             : sf::BackgroundFlowOptions::Geometry::kFundamental;
   const bool baselines = !args.getFlag("no-baselines");
   Pooled sgm, ext, dense, dis, deep;
   double t_match = 0, t_sgm = 0, t_ext = 0, t_planes = 0, t_feat = 0;

@@ -379,4 +379,70 @@ TEST(BackgroundFlow, BadInputsThrow) {
       sf::Error);
   EXPECT_THROW(sf::estimateBackgroundFlow(im, im, f, f, cv::Mat(5, 5, CV_8U), s.K, false),
                sf::Error);
+  const sf::FlowField wrong_size(cv::Mat(5, 5, CV_32FC2), cv::Mat(5, 5, CV_8U));
+  EXPECT_THROW(sf::estimateBackgroundFlow(im, im, f, f, cv::Mat(), s.K, true, {}, nullptr, nullptr,
+                                          &wrong_size),
+               sf::Error);
+}
+
+// Geometry::kBestOnMatches: the independent matches decide between the 8-point F and the
+// 5-point E. Matches placed exactly on one model's epipolar lines must choose that model; the
+// true flow must choose one whose epipole is right; kFundamental ignores the matches.
+TEST(BackgroundFlow, IndependentMatchesChooseBetweenFAndE) {
+  const Street s(forwardDrive());
+  const cv::Mat i1 = s.image(false), i2 = s.image(true);
+  const sf::FeatureMap f1 = s.features(false), f2 = s.features(true);
+  // The true flow on a 3-px grid (pixels that stay in view).
+  sf::FlowField truth(cv::Mat(s.size, CV_32FC2, cv::Scalar(0, 0)), cv::Mat::zeros(s.size, CV_8U));
+  for (int y = 0; y < s.size.height; y += 3)
+    for (int x = 0; x < s.size.width; x += 3) {
+      if (!s.inView2(x, y)) continue;
+      truth.flow.at<cv::Vec2f>(y, x) = s.trueFlow(x, y);
+      truth.valid.at<uchar>(y, x) = 255;
+    }
+  sf::BackgroundFlowOptions only_f;
+  only_f.geometry = sf::BackgroundFlowOptions::Geometry::kFundamental;
+  const sf::BackgroundFlowResult rf = sf::estimateBackgroundFlow(
+      i1, i2, f1, f2, cv::Mat(), s.K, true, only_f, nullptr, nullptr, &truth);
+  ASSERT_EQ(rf.status, sf::BackgroundStatus::kOk) << rf.status_text;
+  ASSERT_TRUE(rf.has_essential && rf.essential.ok());
+  EXPECT_EQ(rf.check_matches, 0);
+  EXPECT_FALSE(rf.used_essential);
+  const Eigen::Matrix3d F = rf.fit.F;
+  const Eigen::Matrix3d F_e = sf::fundamentalFromEssential(rf.essential.E, s.K, s.K);
+
+  // The true matches moved onto one model's epipolar lines in image 2.
+  auto onLinesOf = [&](const Eigen::Matrix3d& G) {
+    sf::FlowField m = truth;
+    m.flow = truth.flow.clone();
+    for (int y = 0; y < s.size.height; ++y)
+      for (int x = 0; x < s.size.width; ++x) {
+        if (!m.valid.at<uchar>(y, x)) continue;
+        cv::Vec2f& u = m.flow.at<cv::Vec2f>(y, x);
+        const Eigen::Vector3d l = G * Eigen::Vector3d(x, y, 1);
+        const Eigen::Vector2d q(x + u[0], y + u[1]);
+        const double d = (l.dot(Eigen::Vector3d(q.x(), q.y(), 1))) / l.head<2>().squaredNorm();
+        u[0] -= static_cast<float>(d * l.x());
+        u[1] -= static_cast<float>(d * l.y());
+      }
+    return m;
+  };
+  const sf::FlowField on_e = onLinesOf(F_e), on_f = onLinesOf(F);
+  const sf::BackgroundFlowResult re =
+      sf::estimateBackgroundFlow(i1, i2, f1, f2, cv::Mat(), s.K, true, {}, nullptr, nullptr, &on_e);
+  EXPECT_GT(re.check_matches, 1000);
+  EXPECT_LT(re.check_median_E_px, re.check_median_F_px);
+  EXPECT_TRUE(re.used_essential) << re.status_text;
+  EXPECT_NE(re.status_text.find("chosen on"), std::string::npos) << re.status_text;
+  const sf::BackgroundFlowResult rF =
+      sf::estimateBackgroundFlow(i1, i2, f1, f2, cv::Mat(), s.K, true, {}, nullptr, nullptr, &on_f);
+  EXPECT_LT(rF.check_median_F_px, rF.check_median_E_px);
+  EXPECT_FALSE(rF.used_essential) << rF.status_text;
+
+  // With the true flow: whichever is chosen agrees with the matches better, and is right.
+  const sf::BackgroundFlowResult rt = sf::estimateBackgroundFlow(
+      i1, i2, f1, f2, cv::Mat(), s.K, true, {}, nullptr, nullptr, &truth);
+  EXPECT_EQ(rt.used_essential, rt.check_median_E_px < rt.check_median_F_px);
+  const Eigen::Vector3d e = s.K * s.motion.t;
+  EXPECT_LT((rt.epipole - e.head<2>() / e.z()).norm(), 6.0) << rt.status_text;
 }

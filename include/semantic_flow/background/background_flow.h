@@ -14,10 +14,11 @@
 // range_min_delta_px from the epipole): their g = omega / (1 - omega)
 // = d / delta, between the `range_low_percentile` and `range_high_percentile` percentiles,
 // always including g = 0 (points at infinity), the upper end multiplied by
-// `range_high_factor` and both ends widened by `range_margin_px` at the reference delta (SIFT
-// rarely matches the fast road next to the car, whose flow is the largest). Labels are uniform
-// in g -- the disparity d = delta * g is then uniform in pixels for every pixel -- with a step of
-// 1 px at the reference delta (the `reference_delta_percentile` of the background pixels'
+// `range_high_factor`, the side opposite the median's sign dropped (one_sided_range: v_z / Z
+// has one sign over a static scene) and both ends widened by `range_margin_px` at the reference
+// delta (SIFT rarely matches the fast road next to the car, whose flow is the largest). Labels are
+// uniform in g -- the disparity d = delta * g is then uniform in pixels for every pixel -- with a
+// step of 1 px at the reference delta (the `reference_delta_percentile` of the background pixels'
 // delta), i.e. step_g = 1 / delta_ref; beyond `max_labels` the step grows to fit the range.
 // The backward search (image 2 -> image 1, F^T) uses the same policy on its own geometry.
 //
@@ -26,6 +27,7 @@
 // homography's (H p - p on every background pixel) -- correct for a pure rotation, whatever
 // the depth; the omega maps stay NaN. An epipole at infinity (sideways motion) has no vz-ratio:
 // kFailed with that reason (the per-object stage's disparity search covers that case).
+#include <cmath>
 #include <string>
 #include <vector>
 
@@ -50,7 +52,17 @@ struct BackgroundFlowOptions {
   int foreground_margin_px = 5;    // instance masks are dilated by this before SIFT
   // With intrinsics, estimate E too (always, for the comparison); use it for the flow instead
   // of F (F = K^-T E K^-1) only when this is set and E succeeded.
-  bool flow_from_essential = false;
+  // Which epipolar geometry drives the flow: the 8-point F of the SIFT inliers, the 5-point E
+  // (intrinsics known), or whichever of the two better explains independent matches
+  // (estimateBackgroundFlow's check_matches: the network's confident matches on the background,
+  // in the pipeline), by their median symmetric epipolar distance. Neither was fitted to those
+  // matches, so the 8-point F's extra freedom does not win by itself. Why: on a street whose
+  // road is texture-less, SIFT matches lie on distant facades, the 8-point F is close to a
+  // homography's and can put the epipole 100 px off while fitting its own inliers to 1 px; E
+  // fails on other pairs; the dense matches also cover the road (measured in the README).
+  enum class Geometry { kFundamental, kEssential, kBestOnMatches };
+  Geometry geometry = Geometry::kBestOnMatches;
+  int check_max_matches = 20000;  // check_matches used at most (an even subsample)
   // ---- 2./3. omega labels and SGM
   EpipolarCostOptions cost;
   SgmParams sgm = [] {
@@ -60,6 +72,10 @@ struct BackgroundFlowOptions {
   }();
   double range_low_percentile = 0.01, range_high_percentile = 0.99;
   double range_high_factor = 1.5;
+  // A static scene lies in front of the camera, so g has the sign of v_z at every pixel: the
+  // side opposite the inliers' median g keeps only range_margin_px (their noise), instead of
+  // a percentile that a few wrong SIFT inliers can stretch (false: both sides as measured).
+  bool one_sided_range = true;
   double range_margin_px = 6.0;
   // Only inliers at least this far from the epipole set the range (g = d / delta is noise
   // near it).
@@ -100,6 +116,11 @@ struct BackgroundFlowResult {
   bool has_essential = false;
   EssentialFit essential;                            // E (5-point), when intrinsics were known
   Eigen::Matrix3d F_used = Eigen::Matrix3d::Zero();  // what the flow used
+  bool used_essential = false;                       // F_used came from E
+  // kBestOnMatches: median symmetric epipolar distance (px) of the check matches under F and
+  // under E's F, and how many were used; NaN / 0 when no comparison was made.
+  double check_median_F_px = NAN, check_median_E_px = NAN;
+  int check_matches = 0;
   EgoPriorUse prior_use = EgoPriorUse::kNone;
   Eigen::Matrix3d homography = Eigen::Matrix3d::Identity();  // kDegenerate only
   Eigen::Vector2d epipole = Eigen::Vector2d::Zero();         // o', image 2 (pixels)
@@ -140,13 +161,17 @@ struct SiftSource {
 // Throws Error on size/type mismatches; geometry failures are reported in the status.
 // prior_F (optional): the F of a known ego motion (x2^T F x1 = 0 at this resolution, e.g.
 // fundamentalFromMotion(K, tf's motion)); see EgoPriorUse for how it is used.
+// check_matches (optional, image-sized): independent matches (valid pixels; foreground ones are
+// ignored) that choose between F and E with Geometry::kBestOnMatches; without them, or without
+// an E, F is used.
 BackgroundFlowResult estimateBackgroundFlow(const cv::Mat& image1, const cv::Mat& image2,
                                             const FeatureMap& features1,
                                             const FeatureMap& features2, const cv::Mat& foreground,
                                             const Eigen::Matrix3d& K, bool intrinsics_known,
                                             const BackgroundFlowOptions& options = {},
                                             const Eigen::Matrix3d* prior_F = nullptr,
-                                            const SiftSource* sift_source = nullptr);
+                                            const SiftSource* sift_source = nullptr,
+                                            const FlowField* check_matches = nullptr);
 
 // ---- the steps, exposed for tests, the benchmark and other stages
 
