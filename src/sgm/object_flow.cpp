@@ -75,6 +75,14 @@ EpipolarFit scoreBackgroundF(const Eigen::Matrix3d& F, const std::vector<cv::Poi
   return fit;
 }
 
+// Sum over the matches of min(squared symmetric epipolar distance, thr^2).
+double msacCost(const Eigen::Matrix3d& F, const std::vector<Eigen::Vector2d>& a,
+                const std::vector<Eigen::Vector2d>& b, double thr2) {
+  double cost = 0;
+  for (double e : squaredEpipolarErrors(F, a, b)) cost += std::min(e, thr2);
+  return cost;
+}
+
 std::vector<float> rangeSteps(const std::vector<float>& disparities, const ObjectFlowOptions& o,
                               float* lo_out, float* hi_out) {
   const float lo = percentile(disparities, o.disparity_percentile) - o.disparity_margin_px;
@@ -106,6 +114,27 @@ std::vector<float> disparitySteps(float lo, float hi, int max_labels) {
   const float step = n1 <= max_labels ? 1.f : (hi - lo) / (n - 1);
   for (int i = 0; i < n; ++i) steps[i] = lo + step * i;
   return steps;
+}
+
+bool heldOutPrefersBackground(const Eigen::Matrix3d& background_F,
+                              const std::vector<cv::Point2f>& p1,
+                              const std::vector<cv::Point2f>& p2, const FundamentalOptions& fo) {
+  std::vector<cv::Point2f> fit1, fit2;
+  std::vector<Eigen::Vector2d> test1, test2;
+  for (size_t i = 0; i < p1.size(); ++i) {
+    if (i % 2 == 0) {
+      fit1.push_back(p1[i]);
+      fit2.push_back(p2[i]);
+    } else {
+      test1.emplace_back(p1[i].x, p1[i].y);
+      test2.emplace_back(p2[i].x, p2[i].y);
+    }
+  }
+  const EpipolarFit half = estimateFundamental(fit1, fit2, fo);
+  if (test1.empty()) return false;
+  if (!half.ok()) return true;
+  const double thr2 = fo.inlier_threshold_px * fo.inlier_threshold_px;
+  return msacCost(background_F, test1, test2, thr2) <= msacCost(half.F, test1, test2, thr2);
 }
 
 ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, const cv::Mat& mask,
@@ -149,7 +178,12 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
     EpipolarFit bg =
         scoreBackgroundF(background_F, p1, p2, o.fundamental, std::max(8, o.min_background_matches),
                          o.background_min_inlier_ratio);
-    if (bg.ok() && (!r.fit.ok() || bg.median_sq_error <= r.fit.median_sq_error)) {
+    bool take = bg.ok() && (!r.fit.ok() || bg.median_sq_error <= r.fit.median_sq_error);
+    if (!take && bg.ok() && o.held_out_selection) {
+      take = heldOutPrefersBackground(background_F, p1, p2, o.fundamental);
+      r.held_out_background = take;
+    }
+    if (take) {
       r.fit = std::move(bg);
       r.background_F = true;
     } else if (!r.fit.ok()) {
@@ -214,10 +248,11 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
   }
   r.status = ObjectFlowStatus::kOk;
   std::ostringstream text;
-  text << "ok: " << (r.background_F ? "background " : "") << "F from " << r.fit.num_inliers << "/"
-       << r.fit.num_matches << " matches, rms " << r.fit.inlier_rms_px << " px; " << steps.size()
-       << " labels [" << r.disparity_min << ", " << r.disparity_max << "] px; kept " << r.lr_kept
-       << "/" << r.sgm_valid << " after LR";
+  text << "ok: " << (r.background_F ? "background " : "")
+       << (r.held_out_background ? "(held-out matches) " : "") << "F from " << r.fit.num_inliers
+       << "/" << r.fit.num_matches << " matches, rms " << r.fit.inlier_rms_px << " px; "
+       << steps.size() << " labels [" << r.disparity_min << ", " << r.disparity_max << "] px; kept "
+       << r.lr_kept << "/" << r.sgm_valid << " after LR";
   r.status_text = text.str();
   return finish();
 }

@@ -237,3 +237,53 @@ TEST(ObjectFlow, BackgroundFNeedsFewerInliersThanAFreeFit) {
   score(s, r.flow, &fl, &epe, &density);
   EXPECT_LT(fl, 1.0) << r.status_text;
 }
+
+namespace {
+
+// n random points 8-30 m ahead seen before and after `motion` (KITTI-like K, 1242 x 375), 0.4 px
+// of noise, a share of the matches replaced by random image-2 points.
+void rigidMatches(const sf::RigidMotion& motion, int n, double outliers, unsigned seed,
+                  std::vector<cv::Point2f>* p1, std::vector<cv::Point2f>* p2) {
+  Eigen::Matrix3d K;
+  K << 721.5, 0, 609.6, 0, 721.5, 172.9, 0, 0, 1;
+  std::mt19937 rng(seed);
+  std::uniform_real_distribution<double> X(-8, 8), Y(-2, 1.5), Z(8, 30), u(0, 1242), v(0, 375),
+      unit(0, 1);
+  std::normal_distribution<double> noise(0, 0.4);
+  while (static_cast<int>(p1->size()) < n) {
+    const Eigen::Vector3d P(X(rng), Y(rng), Z(rng));
+    const Eigen::Vector3d a = K * P, b = K * motion.apply(P);
+    const bool out = unit(rng) < outliers;
+    const double ou = u(rng), ov = v(rng);
+    p1->emplace_back(static_cast<float>(a.x() / a.z() + noise(rng)),
+                     static_cast<float>(a.y() / a.z() + noise(rng)));
+    p2->emplace_back(static_cast<float>(out ? ou : b.x() / b.z() + noise(rng)),
+                     static_cast<float>(out ? ov : b.y() / b.z() + noise(rng)));
+  }
+}
+
+}  // namespace
+
+// Cross-validated choice between the object's own F and the background's: the true model wins
+// on held-out matches although a free fit always matches its own data at least as well.
+TEST(ObjectFlow, HeldOutMatchesPreferTheTrueHypothesis) {
+  Eigen::Matrix3d K;
+  K << 721.5, 0, 609.6, 0, 721.5, 172.9, 0, 0, 1;
+  const sf::RigidMotion ego(sf::rotationY(0.01), Eigen::Vector3d(0.02, 0.0, 1.0));
+  const Eigen::Matrix3d background_F = sf::fundamentalFromMotion(K, ego);
+  const sf::FundamentalOptions fo;
+  // A parked car: its matches follow the ego motion (30 % gross outliers).
+  std::vector<cv::Point2f> a, b;
+  rigidMatches(ego, 1200, 0.3, 1, &a, &b);
+  EXPECT_TRUE(sf::heldOutPrefersBackground(background_F, a, b, fo));
+  // A car crossing the road: its own F explains the held-out matches, the background's cannot.
+  std::vector<cv::Point2f> c, d;
+  rigidMatches(sf::RigidMotion(Eigen::Matrix3d::Identity(), Eigen::Vector3d(0.8, 0.0, 0.3)), 1200,
+               0.3, 2, &c, &d);
+  EXPECT_FALSE(sf::heldOutPrefersBackground(background_F, c, d, fo));
+  // Too few matches for a fit on half of them: the own F is marginal, the background's F wins.
+  std::vector<cv::Point2f> e, f;
+  rigidMatches(sf::RigidMotion(Eigen::Matrix3d::Identity(), Eigen::Vector3d(0.8, 0.0, 0.3)),
+               fo.min_matches + 4, 0.0, 3, &e, &f);
+  EXPECT_TRUE(sf::heldOutPrefersBackground(background_F, e, f, fo));
+}

@@ -55,14 +55,22 @@ struct ObjectFlowOptions {
   // min_inlier_ratio); measured with sf_object_bench: objects whose own fit failed on bad
   // matches are better served by SGM along the background's lines than by those matches.
   double background_min_inlier_ratio = 0.25;
+  // The object's own F is fitted to the very matches the two hypotheses are compared on, so its
+  // 7 free parameters lower its median even for a parked car, whose true F is the background's.
+  // With held_out_selection, when the own fit wins that comparison, it is fitted again on every
+  // other match and both are scored on the remaining half (MSAC: squared epipolar distance
+  // truncated at the RANSAC threshold): the background's F is taken when it explains the
+  // held-out matches at least as well (cross-validated model selection).
+  bool held_out_selection = true;
 };
 
 struct ObjectFlowResult {
   int instance_id = 0;
   ObjectFlowStatus status = ObjectFlowStatus::kEmpty;
   std::string status_text;
-  EpipolarFit fit;            // F and its RANSAC statistics (also on fallback)
-  bool background_F = false;  // fit.F is the background's F (see ObjectFlowOptions)
+  EpipolarFit fit;                   // F and its RANSAC statistics (also on fallback)
+  bool background_F = false;         // fit.F is the background's F (see ObjectFlowOptions)
+  bool held_out_background = false;  // ... chosen by the held-out comparison
   Eigen::Vector2d epipole = Eigen::Vector2d::Zero();  // image 2, pixels (if finite)
   bool epipole_at_infinity = false;
   int pixels = 0;             // mask pixels
@@ -95,5 +103,13 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& features1, const FeatureMa
 
 // The disparity labels for a range [lo, hi] (pixels): 1 px steps, or max_labels evenly spaced.
 std::vector<float> disparitySteps(float lo, float hi, int max_labels);
+
+// ObjectFlowOptions::held_out_selection's test: the own F fitted (estimateFundamental with
+// `fo`) on the even-indexed matches, it and background_F scored on the odd-indexed ones by MSAC;
+// true when the background's F scores no worse, or when the half fit fails its checks (the own
+// F was marginal). Exposed for tests.
+bool heldOutPrefersBackground(const Eigen::Matrix3d& background_F,
+                              const std::vector<cv::Point2f>& p1,
+                              const std::vector<cv::Point2f>& p2, const FundamentalOptions& fo);
 
 }  // namespace semantic_flow
