@@ -61,6 +61,68 @@ struct QuantizedMap {
 // form gave such pixels NaN scores, i.e. "no evidence").
 enum class NonFinite { kThrow, kMarkInvalid };
 
+// max |v| over the finite values of v[0..n); *bad is set when any value is NaN or infinite.
+inline float finiteAbsMax(const float* v, size_t n, bool* bad) {
+  float m = 0.f;
+  size_t i = 0;
+#ifdef SF_MATCH_VNNI
+  __m512 vmax = _mm512_setzero_ps();
+  const __m512 inf = _mm512_set1_ps(INFINITY);
+  __mmask16 finite_all = 0xffff;
+  for (; i + 16 <= n; i += 16) {
+    const __m512 a = _mm512_abs_ps(_mm512_loadu_ps(v + i));
+    const __mmask16 finite = _mm512_cmp_ps_mask(a, inf, _CMP_LT_OQ);  // false for NaN and inf
+    finite_all &= finite;
+    vmax = _mm512_mask_max_ps(vmax, finite, vmax, a);
+  }
+  // Lane reductions by hand: GCC 12's _mm512_reduce_* trip -Wmaybe-uninitialized.
+  alignas(64) float lanes[16];
+  _mm512_store_ps(lanes, vmax);
+  for (float l : lanes) m = std::max(m, l);
+  if (finite_all != 0xffff) *bad = true;
+#endif
+  for (; i < n; ++i) {
+    if (!std::isfinite(v[i])) {
+      *bad = true;
+    } else {
+      m = std::max(m, std::fabs(v[i]));
+    }
+  }
+  return m;
+}
+
+// dst[c] = round(src[c] * inv) (+ 128 when as_unsigned) for c < dim; returns the sum of the
+// rounded values. The caller's scale keeps |round(...)| <= 127. Rounding is to nearest even
+// in both paths (cvRound and vcvtps2dq under the default MXCSR), so they agree bit for bit.
+inline int32_t quantizeVector(const float* src, int dim, float inv, bool as_unsigned,
+                              uint8_t* dst) {
+  int32_t sum = 0;
+  int c = 0;
+#ifdef SF_MATCH_VNNI
+  const __m512 vinv = _mm512_set1_ps(inv);
+  const __m512i offset = _mm512_set1_epi32(as_unsigned ? 128 : 0);
+  __m512i vsum = _mm512_setzero_si512();
+  for (; c + 16 <= dim; c += 16) {
+    // The zero-masked forms with all lanes set: the plain ones start from an "undefined"
+    // register that GCC 12 reports under -Wmaybe-uninitialized.
+    const __m512i q =
+        _mm512_maskz_cvtps_epi32(0xffff, _mm512_mul_ps(_mm512_loadu_ps(src + c), vinv));
+    vsum = _mm512_add_epi32(vsum, q);
+    _mm_storeu_si128(reinterpret_cast<__m128i*>(dst + c),
+                     _mm512_maskz_cvtepi32_epi8(0xffff, _mm512_add_epi32(q, offset)));
+  }
+  alignas(64) int32_t lanes[16];
+  _mm512_store_si512(lanes, vsum);
+  for (int32_t l : lanes) sum += l;
+#endif
+  for (; c < dim; ++c) {
+    const int v = cvRound(src[c] * inv);
+    sum += v;
+    dst[c] = static_cast<uint8_t>(as_unsigned ? v + 128 : v);
+  }
+  return sum;
+}
+
 inline QuantizedMap quantize(const FeatureMap& f, bool as_unsigned, cv::Rect region,
                              NonFinite non_finite = NonFinite::kThrow) {
   region &= cv::Rect(0, 0, f.width, f.height);
@@ -78,15 +140,9 @@ inline QuantizedMap quantize(const FeatureMap& f, bool as_unsigned, cv::Rect reg
   cv::parallel_for_(cv::Range(0, q.height), [&](const cv::Range& rows) {
     for (int r = rows.start; r < rows.end; ++r) {
       const float* src = f.at(q.x0, q.y0 + r);
-      float m = 0.f;
-      for (size_t i = 0; i < static_cast<size_t>(q.width) * f.dim; ++i) {
-        if (!std::isfinite(src[i])) {
-          row_bad[r] = 1;
-        } else {
-          m = std::max(m, std::fabs(src[i]));
-        }
-      }
-      row_max[r] = m;
+      bool bad = false;
+      row_max[r] = finiteAbsMax(src, static_cast<size_t>(q.width) * f.dim, &bad);
+      row_bad[r] = bad;
     }
   });
   const bool any_bad = std::find(row_bad.begin(), row_bad.end(), 1) != row_bad.end();
@@ -106,17 +162,12 @@ inline QuantizedMap quantize(const FeatureMap& f, bool as_unsigned, cv::Rect reg
         const size_t p = static_cast<size_t>(r) * q.width + x;
         const float* src = f.at(q.x0 + x, q.y0 + r);
         uint8_t* dst = q.data.data() + p * q.stride;
-        int32_t sum = 0;
         // The first pass found every non-finite value; only then is a pixel checked again.
         if (any_bad && !std::all_of(src, src + f.dim, [](float v) { return std::isfinite(v); })) {
           q.invalid[p] = 1;  // zeros (the padding value) stay in place
           continue;
         }
-        for (int c = 0; c < f.dim; ++c) {
-          const int v = cvRound(src[c] * inv);  // |v| <= 127 by the choice of scale
-          sum += v;
-          dst[c] = static_cast<uint8_t>(as_unsigned ? v + 128 : v);
-        }
+        const int32_t sum = quantizeVector(src, f.dim, inv, as_unsigned, dst);
         if (!as_unsigned) q.offset_sum[p] = 128 * sum;
       }
     }
