@@ -353,6 +353,14 @@ cv::Mat extrapolateOmega(const cv::Mat& omega, const cv::Mat& delta, const cv::M
   return out;
 }
 
+BackgroundFlowOptions::Geometry parseBackgroundGeometry(const std::string& name) {
+  using Geometry = BackgroundFlowOptions::Geometry;
+  if (name == "F") return Geometry::kFundamental;
+  if (name == "E") return Geometry::kEssential;
+  if (name == "best") return Geometry::kBestOnMatches;
+  throw Error("background geometry must be F, E or best (got '" + name + "')");
+}
+
 namespace {
 
 struct CheckScores {

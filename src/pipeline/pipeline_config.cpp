@@ -129,17 +129,7 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   o.object.cost.int8 = o.background.cost.int8 =
       twoWayChoice(args, "cost-precision", "int8", "fp32");
   o.sift_at_input_resolution = twoWayChoice(args, "sift-resolution", "input", "processing");
-  const std::string geometry = args.get("background-geometry");
-  using Geometry = BackgroundFlowOptions::Geometry;
-  if (geometry == "F") {
-    o.background.geometry = Geometry::kFundamental;
-  } else if (geometry == "E") {
-    o.background.geometry = Geometry::kEssential;
-  } else if (geometry == "best") {
-    o.background.geometry = Geometry::kBestOnMatches;
-  } else {
-    throw Error("--background-geometry must be F, E or best (got '" + geometry + "')");
-  }
+  o.background.geometry = parseBackgroundGeometry(args.get("background-geometry"));
   o.processing_scale = args.getDouble("scale");
   o.topk.k = args.getInt("top-k");
   o.topk.coarse_k = std::max(o.topk.coarse_k, o.topk.k);

@@ -498,18 +498,12 @@ void FlowNodelet::configCb(SemanticFlowConfig& c, uint32_t) {
   o.background.planes.superpixel_size = c.superpixel_size;
   o.background.extrapolation_samples = c.extrapolation_samples;
   o.sift_at_input_resolution = c.sift_at_input_resolution;
-  using Geometry = BackgroundFlowOptions::Geometry;
-  if (c.background_geometry == "F") {
-    o.background.geometry = Geometry::kFundamental;
-  } else if (c.background_geometry == "E") {
-    o.background.geometry = Geometry::kEssential;
-  } else {
-    if (c.background_geometry != "best") {
-      ROS_WARN("semantic_flow: background_geometry must be F, E or best (got '%s'); using best",
-               c.background_geometry.c_str());
-      c.background_geometry = "best";
-    }
-    o.background.geometry = Geometry::kBestOnMatches;
+  try {
+    o.background.geometry = parseBackgroundGeometry(c.background_geometry);
+  } catch (const Error& e) {
+    ROS_WARN("semantic_flow: %s; using best", e.what());
+    c.background_geometry = "best";
+    o.background.geometry = BackgroundFlowOptions::Geometry::kBestOnMatches;
   }
   o.processing_scale = c.processing_scale;
   options_changed_ = true;

@@ -102,6 +102,9 @@ enum class BackgroundStatus {
 };
 const char* toString(BackgroundStatus s);
 
+// "F" / "E" / "best" (BackgroundFlowOptions::Geometry); throws semantic_flow::Error otherwise.
+BackgroundFlowOptions::Geometry parseBackgroundGeometry(const std::string& name);
+
 // What became of an ego-motion prior (estimateBackgroundFlow's prior_F, e.g. from tf): none
 // given; an extra RANSAC hypothesis that a SIFT sample out-ranked; the best-ranked hypothesis
 // (refined on its inliers, then used); or the fallback F because the SIFT estimate failed
