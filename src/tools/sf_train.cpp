@@ -215,10 +215,13 @@ std::vector<cv::Mat> calibrationImages(const std::vector<std::string>& dirs, int
   return images;
 }
 
-std::string calibrationSource(const std::vector<std::string>& dirs, size_t images) {
-  std::string s = std::to_string(images) + " images of";
-  for (const auto& d : dirs) s += " " + d;
-  return s;
+// The int8 ranges of `net` measured on calibrationImages(dirs, --calibration-pairs).
+sf::Int8Calibration calibrateOn(sf::FeatureNetwork& net, const std::vector<std::string>& dirs,
+                                const sf::CliArgs& args) {
+  const std::vector<cv::Mat> images = calibrationImages(dirs, args.getInt("calibration-pairs"));
+  std::string source = std::to_string(images.size()) + " images of";
+  for (const auto& d : dirs) source += " " + d;
+  return sf::calibrateInt8(net, images, args.getDouble("calibration-quantile"), source);
 }
 
 // --calibrate: measures the int8 ranges of an existing model and rewrites its header.
@@ -226,12 +229,8 @@ int calibrate(const sf::CliArgs& args, const std::vector<std::string>& data_dirs
   const std::string model = args.get("calibrate");
   nlohmann::json info;
   sf::FeatureNetwork net = sf::loadFeatureNetwork(model, &info);
-  const std::vector<cv::Mat> images =
-      calibrationImages(data_dirs, args.getInt("calibration-pairs"));
   const auto t0 = Clock::now();
-  const sf::Int8Calibration c =
-      sf::calibrateInt8(net, images, args.getDouble("calibration-quantile"),
-                        calibrationSource(data_dirs, images.size()));
+  const sf::Int8Calibration c = calibrateOn(net, data_dirs, args);
   sf::saveFeatureNetwork(model, net, info, c);
   std::printf("sf_train: int8 calibration of %s from %s (quantile %g) in %.1f s: input %.3f,",
               model.c_str(), c.source.c_str(), c.quantile,
@@ -369,11 +368,7 @@ int run(int argc, char** argv) {
     // seconds, too slow for every checkpoint).
     sf::Int8Calibration calibration;
     if (final_save) {
-      const std::vector<cv::Mat> images =
-          calibrationImages(data_dirs, args.getInt("calibration-pairs"));
-      calibration =
-          sf::calibrateInt8(trainer.network(), images, args.getDouble("calibration-quantile"),
-                            calibrationSource(data_dirs, images.size()));
+      calibration = calibrateOn(trainer.network(), data_dirs, args);
       trainer.network()->train();
     }
     sf::saveFeatureNetwork(out, trainer.network(), info, calibration);
