@@ -75,14 +75,6 @@ EpipolarFit scoreBackgroundF(const Eigen::Matrix3d& F, const std::vector<cv::Poi
   return fit;
 }
 
-// Sum over the matches of min(squared symmetric epipolar distance, thr^2).
-double msacCost(const Eigen::Matrix3d& F, const std::vector<Eigen::Vector2d>& a,
-                const std::vector<Eigen::Vector2d>& b, double thr2) {
-  double cost = 0;
-  for (double e : squaredEpipolarErrors(F, a, b)) cost += std::min(e, thr2);
-  return cost;
-}
-
 std::vector<float> rangeSteps(const std::vector<float>& disparities, const ObjectFlowOptions& o,
                               float* lo_out, float* hi_out) {
   const float lo = percentile(disparities, o.disparity_percentile) - o.disparity_margin_px;
@@ -119,22 +111,19 @@ std::vector<float> disparitySteps(float lo, float hi, int max_labels) {
 bool heldOutPrefersBackground(const Eigen::Matrix3d& background_F,
                               const std::vector<cv::Point2f>& p1,
                               const std::vector<cv::Point2f>& p2, const FundamentalOptions& fo) {
-  std::vector<cv::Point2f> fit1, fit2;
-  std::vector<Eigen::Vector2d> test1, test2;
+  if (p1.size() < 2) return false;
+  std::vector<cv::Point2f> fit1, fit2, test1, test2;
   for (size_t i = 0; i < p1.size(); ++i) {
-    if (i % 2 == 0) {
-      fit1.push_back(p1[i]);
-      fit2.push_back(p2[i]);
-    } else {
-      test1.emplace_back(p1[i].x, p1[i].y);
-      test2.emplace_back(p2[i].x, p2[i].y);
-    }
+    (i % 2 == 0 ? fit1 : test1).push_back(p1[i]);
+    (i % 2 == 0 ? fit2 : test2).push_back(p2[i]);
   }
   const EpipolarFit half = estimateFundamental(fit1, fit2, fo);
-  if (test1.empty()) return false;
   if (!half.ok()) return true;
-  const double thr2 = fo.inlier_threshold_px * fo.inlier_threshold_px;
-  return msacCost(background_F, test1, test2, thr2) <= msacCost(half.F, test1, test2, thr2);
+  // scoreBackgroundF's truncated_cost is the MSAC score of a fixed F on the given matches.
+  auto msac = [&](const Eigen::Matrix3d& F) {
+    return scoreBackgroundF(F, test1, test2, fo, 1, 0.0).truncated_cost;
+  };
+  return msac(background_F) <= msac(half.F);
 }
 
 ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, const cv::Mat& mask,
