@@ -97,10 +97,16 @@ FeatureNetworkImpl::FeatureNetworkImpl(const FeatureNetworkConfig& config) : con
 }
 
 torch::Tensor FeatureNetworkImpl::forward(torch::Tensor x) {
+  return forward(std::move(x), nullptr);
+}
+
+torch::Tensor FeatureNetworkImpl::forward(
+    torch::Tensor x, const std::function<void(int, const torch::Tensor&)>& each_layer) {
   const int n = config_.layers();
   for (int i = 0; i < n; ++i) {
     x = norms_[i]->forward(convs_[i]->forward(x));
     if (i + 1 < n || config_.last_relu) x = torch::relu(x);
+    if (each_layer) each_layer(i, x);
   }
   return x;
 }
@@ -220,14 +226,9 @@ Int8Calibration calibrateInt8(FeatureNetwork& net, const std::vector<cv::Mat>& i
     torch::Tensor x = torch::constant_pad_nd(imageToTensor(image), {pad, pad, pad, pad}, 0.0);
     // The whole input range (it is only 3 channels of a per-image standardised image).
     c.input_max = std::max(c.input_max, absQuantile(x, 1.0));
-    for (int i = 0; i < config.layers(); ++i) {
-      // Holder copies (shared pointers): forward() is not const.
-      torch::nn::Conv2d conv = net->convs()[i];
-      torch::nn::BatchNorm2d norm = net->norms()[i];
-      x = norm->forward(conv->forward(x));
-      if (i + 1 < config.layers() || config.last_relu) x = torch::relu(x);
-      c.activation_max[i] = std::max(c.activation_max[i], absQuantile(x, quantile));
-    }
+    net->forward(x, [&](int i, const torch::Tensor& y) {
+      c.activation_max[i] = std::max(c.activation_max[i], absQuantile(y, quantile));
+    });
   }
   // A layer that stayed all zero still needs a valid scale.
   for (float& v : c.activation_max) v = std::max(v, 1e-6f);

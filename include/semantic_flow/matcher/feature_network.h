@@ -13,6 +13,7 @@
 // information), then the tensors as little-endian float32. Loading checks all of it and throws
 // semantic_flow::Error naming the file and the problem, so a missing, truncated, corrupt or
 // incompatible file never gives silently wrong features.
+#include <functional>
 #include <string>
 #include <vector>
 
@@ -46,6 +47,9 @@ class FeatureNetworkImpl : public torch::nn::Module {
   explicit FeatureNetworkImpl(const FeatureNetworkConfig& config);
   // x: N x 3 x H x W (normalised, see normaliseImage); returns N x D x (H-2L) x (W-2L).
   torch::Tensor forward(torch::Tensor x);
+  // The same, calling each_layer(i, output of layer i) after every layer (the int8 calibration).
+  torch::Tensor forward(torch::Tensor x,
+                        const std::function<void(int, const torch::Tensor&)>& each_layer);
   const FeatureNetworkConfig& config() const { return config_; }
   const std::vector<torch::nn::Conv2d>& convs() const { return convs_; }
   const std::vector<torch::nn::BatchNorm2d>& norms() const { return norms_; }
