@@ -316,8 +316,7 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
       options_.sift_at_input_resolution && !a.input.empty() ? &sift_input : nullptr,
       &confident.matches);
   out.seconds.background = since(t0);
-  out.seconds.background_parts = {bg.seconds.matching, bg.seconds.sgm, bg.seconds.extrapolation,
-                                  bg.seconds.slanted_planes};
+  out.seconds.background_parts = bg.seconds;
   out.ego_prior = bg.prior_use;
 
   FlowField flow(cv::Mat(size, CV_32FC2, cv::Scalar(0, 0)), cv::Mat::zeros(size, CV_8U));

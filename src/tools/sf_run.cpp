@@ -34,7 +34,7 @@ nlohmann::json reportJson(const sf::PipelineResult& r) {
                   {"background", r.seconds.background},       {"objects", r.seconds.objects},
                   {"interpolation", r.seconds.interpolation}, {"total", r.seconds.total}};
   const auto& bg = r.seconds.background_parts;
-  j["seconds"]["background_parts"] = {{"sift", bg.sift},
+  j["seconds"]["background_parts"] = {{"sift", bg.matching},
                                       {"sgm", bg.sgm},
                                       {"extrapolation", bg.extrapolation},
                                       {"slanted_planes", bg.slanted_planes}};

@@ -112,6 +112,12 @@ BackgroundFlowOptions::Geometry parseBackgroundGeometry(const std::string& name)
 enum class EgoPriorUse { kNone, kRankedLower, kSelected, kFallback };
 const char* toString(EgoPriorUse u);
 
+// Seconds of the background's steps: SIFT matching with F / E, the vz-ratio SGM with its
+// left-right check, the extrapolation, the slanted planes.
+struct BackgroundTimings {
+  double matching = 0, sgm = 0, extrapolation = 0, slanted_planes = 0;
+};
+
 struct BackgroundFlowResult {
   BackgroundStatus status = BackgroundStatus::kFailed;
   std::string status_text;
@@ -139,9 +145,7 @@ struct BackgroundFlowResult {
   FlowField flow_sgm, flow_extrapolated, flow_dense;
   cv::Mat superpixels;  // CV_32S labels of the slanted-plane stage (-1 = foreground)
   SlantedPlaneStats plane_stats;
-  struct {
-    double matching = 0, sgm = 0, extrapolation = 0, slanted_planes = 0;
-  } seconds;
+  BackgroundTimings seconds;
   int sift_matches = 0;  // ratio-test matches on the background
   int background_pixels = 0;
   int sgm_valid = 0;     // forward SGM labels

@@ -93,11 +93,7 @@ struct ObjectReport {
 
 struct StageTimings {
   double features = 0, matching = 0, background = 0, objects = 0, interpolation = 0, total = 0;
-  // The background's parts (within `background`): SIFT + F/E, the vz-ratio SGM with its
-  // left-right check, the 3D extrapolation, the slanted planes.
-  struct {
-    double sift = 0, sgm = 0, extrapolation = 0, slanted_planes = 0;
-  } background_parts;
+  BackgroundTimings background_parts;  // the background's steps (within `background`)
 };
 
 struct PipelineResult {
