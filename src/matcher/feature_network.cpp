@@ -5,6 +5,7 @@
 #include <cstdio>
 #include <cstring>
 #include <fstream>
+#include <limits>
 #include <sstream>
 
 #include <opencv2/imgproc.hpp>
@@ -210,10 +211,25 @@ float absQuantile(const torch::Tensor& t, double quantile) {
 
 }  // namespace
 
+int64_t flushSubnormalParameters(FeatureNetwork& net) {
+  torch::NoGradGuard no_grad;
+  int64_t flushed = 0;
+  const auto flush = [&flushed](torch::Tensor& t) {
+    if (!t.defined() || !t.is_floating_point()) return;
+    const torch::Tensor tiny = (t.abs() < std::numeric_limits<float>::min()) & (t != 0);
+    flushed += tiny.sum().item<int64_t>();
+    t.masked_fill_(tiny, 0.0);
+  };
+  for (torch::Tensor& p : net->parameters()) flush(p);
+  for (torch::Tensor& b : net->buffers()) flush(b);
+  return flushed;
+}
+
 Int8Calibration calibrateInt8(FeatureNetwork& net, const std::vector<cv::Mat>& images,
                               double quantile, const std::string& source) {
   if (images.empty()) throw Error("int8 calibration: no images");
   if (!(quantile > 0 && quantile <= 1)) throw Error("int8 calibration: quantile must be in (0, 1]");
+  flushSubnormalParameters(net);
   torch::NoGradGuard no_grad;
   net->eval();
   const FeatureNetworkConfig& config = net->config();

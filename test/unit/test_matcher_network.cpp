@@ -3,6 +3,7 @@
 #include <cstdio>
 #include <fstream>
 #include <iterator>
+#include <limits>
 #include <random>
 #include <string>
 
@@ -240,6 +241,46 @@ TEST(MatcherNetwork, ExtractorPadsToImageSizeAndMatchesPatchForward) {
   seq.push(p.b);
   ASSERT_TRUE(seq.hasPair());
   EXPECT_EQ(seq.previous().data, f.data);
+  std::remove(path.c_str());
+}
+
+// Weight decay leaves the weights of dead filters subnormal after long runs; fp32 convolutions
+// on them ran 30x slower. They are flushed to zero (counted), normal values are untouched, and
+// the extractor's features equal those of the flushed network.
+TEST(MatcherNetwork, SubnormalWeightsAreFlushedToZero) {
+  torch::set_num_threads(1);
+  sf::FeatureNetwork net = randomNetwork(true);
+  const float tiny = std::numeric_limits<float>::min() / 8;  // subnormal
+  {
+    torch::NoGradGuard g;
+    torch::Tensor w = net->convs()[3]->weight;
+    w.narrow(0, 5, 2).fill_(tiny);            // two dead filters
+    w.narrow(0, 9, 1).fill_(-tiny);           // negative subnormals too
+    net->norms()[4]->running_mean[7] = tiny;  // a buffer
+  }
+  const torch::Tensor before = net->convs()[3]->weight.clone();
+  const std::string path = tempPath("subnormal.sfnet");
+  sf::saveFeatureNetwork(path, net);
+  const ShiftedPair p = shiftedPair(33, 21, 0, 0, 4);
+  const sf::FeatureMap with_subnormals = sf::FeatureExtractor(path).compute(p.a);
+
+  const int64_t per_filter = before[0].numel();
+  EXPECT_EQ(sf::flushSubnormalParameters(net), 3 * per_filter + 1);
+  const torch::Tensor after = net->convs()[3]->weight;
+  EXPECT_EQ(after.narrow(0, 5, 2).abs().max().item<float>(), 0.f);
+  EXPECT_EQ(after.narrow(0, 9, 1).abs().max().item<float>(), 0.f);
+  EXPECT_EQ(net->norms()[4]->running_mean[7].item<float>(), 0.f);
+  EXPECT_TRUE(torch::equal(after.narrow(0, 0, 5), before.narrow(0, 0, 5)));
+  EXPECT_EQ(sf::flushSubnormalParameters(net), 0);  // nothing left
+
+  sf::saveFeatureNetwork(path, net);
+  const sf::FeatureMap flushed = sf::FeatureExtractor(path).compute(p.a);
+  ASSERT_EQ(flushed.data.size(), with_subnormals.data.size());
+  double diff = 0;
+  for (size_t i = 0; i < flushed.data.size(); ++i) {
+    diff = std::max(diff, double(std::fabs(flushed.data[i] - with_subnormals.data[i])));
+  }
+  EXPECT_LT(diff, 1e-5);
   std::remove(path.c_str());
 }
 

@@ -91,9 +91,17 @@ struct Int8Calibration {
   static Int8Calibration fromJson(const nlohmann::json& j, int layers);
 };
 
+// Sets the parameters and batch-norm statistics of `net` whose magnitude is below the smallest
+// normal float to zero, in place; returns how many. Weight decay drives the weights of dead
+// filters towards zero, and after ~12k iterations they are subnormal: fp32 convolutions on
+// them ran ~30x slower (127 s instead of ~5 s per 1242x375 image). At that size they
+// contribute nothing. (bf16 and int8 kernels flush them by themselves.)
+int64_t flushSubnormalParameters(FeatureNetwork& net);
+
 // Measures the ranges with fp32 forward passes over the images, padded as FeatureExtractor
 // pads them. A quantile below 1 ignores the rare extreme activations that would otherwise
-// stretch the 8-bit grid (measured in the README's model card).
+// stretch the 8-bit grid (measured in the README's model card). Flushes the subnormal
+// parameters first (flushSubnormalParameters), so the passes run at full speed.
 Int8Calibration calibrateInt8(FeatureNetwork& net, const std::vector<cv::Mat>& images,
                               double quantile, const std::string& source);
 
