@@ -3,9 +3,11 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <exception>
 #include <map>
 #include <set>
 
+#include <opencv2/core/utility.hpp>
 #include <opencv2/imgproc.hpp>
 
 #include "semantic_flow/error.h"
@@ -106,6 +108,55 @@ void interpolateInside(const cv::Mat& image, const cv::Mat& mask, const FlowFiel
       source.at<uchar>(y + roi.y, x + roi.x) = static_cast<uchar>(FlowSource::kInterpolated);
     }
   }
+}
+
+// The objects' flows (each independent of the others), results in the order of `masks`.
+// Objects that hold at least half of the pixels still to do run alone, with their stages' own
+// parallel loops; the others run in parallel over the objects, largest first, each on one
+// thread (OpenCV runs a nested parallel_for_ serially): the per-object SGM is sequential, and
+// a frame has many small objects (a street of parked cars). Errors are rethrown here, on the
+// calling thread.
+std::vector<ObjectFlowResult> estimateObjects(const FeatureMap& f1, const FeatureMap& f2,
+                                              const std::vector<cv::Mat>& masks,
+                                              const std::vector<int>& ids,
+                                              const FlowField& confident, const Eigen::Matrix3d& K,
+                                              const ObjectFlowOptions& options,
+                                              const ObjectFlowInputs& inputs) {
+  const size_t n = masks.size();
+  std::vector<ObjectFlowResult> results(n);
+  std::vector<std::exception_ptr> errors(n);
+  const auto run = [&](size_t i) {
+    try {
+      results[i] = estimateObjectFlow(f1, f2, masks[i], confident, K, ids[i], options, inputs);
+    } catch (...) {
+      errors[i] = std::current_exception();
+    }
+  };
+  std::vector<int> pixels(n);
+  std::vector<size_t> order(n);
+  long remaining = 0;
+  for (size_t i = 0; i < n; ++i) {
+    pixels[i] = cv::countNonZero(masks[i]);
+    remaining += pixels[i];
+    order[i] = i;
+  }
+  std::stable_sort(order.begin(), order.end(),
+                   [&](size_t x, size_t y) { return pixels[x] > pixels[y]; });
+  size_t next = 0;
+  for (; next < n && 2L * pixels[order[next]] >= remaining; ++next) {
+    run(order[next]);
+    remaining -= pixels[order[next]];
+  }
+  cv::parallel_for_(
+      cv::Range(static_cast<int>(next), static_cast<int>(n)),
+      [&](const cv::Range& r) {
+        for (int k = r.start; k < r.end; ++k) run(order[k]);
+      },
+      static_cast<double>(n - next));
+  for (const std::exception_ptr& e : errors) {
+    if (e) std::rethrow_exception(e);
+  }
+  return results;
 }
 
 }  // namespace
@@ -370,10 +421,10 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
     t0 = Clock::now();  // the objects' seconds leave the feature time out
   }
   FlowField semi_dense(cv::Mat(size, CV_32FC2, cv::Scalar(0, 0)), cv::Mat::zeros(size, CV_8U));
+  const std::vector<ObjectFlowResult> results = estimateObjects(
+      a.features, b.features, masks, ids, confident.matches, a.K, object_opts, object_inputs);
   for (size_t i = 0; i < ids.size(); ++i) {
-    const ObjectFlowResult r =
-        estimateObjectFlow(a.features, b.features, masks[i], confident.matches, a.K, ids[i],
-                           object_opts, object_inputs);
+    const ObjectFlowResult& r = results[i];
     const uchar src =
         static_cast<uchar>(r.status == ObjectFlowStatus::kFallback ? FlowSource::kObjectFallback
                                                                    : FlowSource::kObjectMatched);
