@@ -2,7 +2,8 @@
 // KITTI-layout set. For each descriptor (the learned features, when a model is given, and the
 // census baseline through the same top-K search, aggregation and confidence selection) it prints:
 //  - at the confident fraction (60 %): the share of confident matches within 3 px of the ground
-//    truth and their KITTI Fl outlier rate, pooled over the pairs;
+//    truth and their KITTI Fl outlier rate, pooled over the pairs; the same for the paper's
+//    comparison, thresholds on the raw top-K's entropy and best softmax score (no aggregation);
 //  - the recall of the fast top-K search against the exhaustive one on 3 crops per set;
 //  - wall and CPU time of the features and of top-K + aggregation, and the peak memory.
 // CPU time (getrusage) is printed beside wall time because the machine is usually shared.
@@ -102,6 +103,9 @@ struct DescriptorReport {
   std::string name;
   std::string note;  // why it was skipped, when it was
   Accuracy acc;
+  // The paper's comparison, same density, on the raw (not aggregated) top-K: threshold on minus
+  // the entropy of the softmax over the K candidates, and on the best softmax probability.
+  Accuracy entropy_acc, raw_best_acc;
   Recall recall;
   Timing features, topk, aggregation, match_total;
 };
@@ -292,6 +296,14 @@ int main(int argc, char** argv) {
         const sf::ConfidentMatches conf =
             sf::selectConfidentFraction(aggregated, sf::bestScoreConfidence(aggregated), fraction);
         scoreConfident(conf, aggregated, pair.gt, rep.acc);
+        scoreConfident(sf::selectConfidentFraction(
+                           topk, sf::negativeEntropyConfidence(topk, agg.temperature), fraction),
+                       topk, pair.gt, rep.entropy_acc);
+        scoreConfident(
+            sf::selectConfidentFraction(
+                topk, sf::bestScoreConfidence(sf::softmaxNormalise(topk, agg.temperature)),
+                fraction),
+            topk, pair.gt, rep.raw_best_acc);
         if (compare_exact && d == 1) {
           sf::AggregationOptions exact = agg;
           exact.union_top = 0;
@@ -348,6 +360,15 @@ int main(int argc, char** argv) {
                   fmt(100 * r.recall.within1 / nc, "%.1f").c_str(),
                   fmt(100 * r.recall.overlap / nc, "%.1f").c_str(), r.features.text().c_str(),
                   r.topk.text().c_str(), r.aggregation.text().c_str());
+    }
+    for (const DescriptorReport& r : reports) {
+      if (!r.note.empty()) continue;
+      std::printf(
+          "%s without aggregation, same density: entropy threshold <=3px %s %%, Fl %s %%; best "
+          "softmax score <=3px %s %%, Fl %s %%\n",
+          r.name.c_str(), fmt(r.entropy_acc.within3Pct()).c_str(),
+          fmt(r.entropy_acc.flPct()).c_str(), fmt(r.raw_best_acc.within3Pct()).c_str(),
+          fmt(r.raw_best_acc.flPct()).c_str());
     }
     std::printf(
         "recall: %% of %d-px crops (3 per set, first pair) where the fast search's best "
