@@ -254,9 +254,25 @@ const char* toString(FitStatus status) {
 std::vector<double> squaredEpipolarErrors(const Eigen::Matrix3d& F,
                                           const std::vector<Eigen::Vector2d>& p1,
                                           const std::vector<Eigen::Vector2d>& p2) {
-  std::vector<double> err(p1.size());
+  // symmetricEpipolarDistance inlined for RANSAC's inner loop (hypotheses x matches; 10 % of a
+  // pipeline profile): both distances share the residual x2^T F x1, and the line norms use
+  // sqrt instead of std::hypot, whose overflow care made it 6 % alone (line coefficients of a
+  // unit-norm F on pixel coordinates are far from overflow). Same values up to rounding.
+  std::vector<double> err(p1.size(), 0.0);
+  if (F.cwiseAbs().maxCoeff() == 0.0) return err;  // as symmetricEpipolarDistance
+  const auto distance = [](double residual, double a, double b) {
+    const double n2 = a * a + b * b;
+    return n2 > 1e-300 ? residual / std::sqrt(n2) : std::numeric_limits<double>::infinity();
+  };
   for (size_t i = 0; i < p1.size(); ++i) {
-    const double d = symmetricEpipolarDistance(F, p1[i], p2[i]);
+    const double x1 = p1[i].x(), y1 = p1[i].y(), x2 = p2[i].x(), y2 = p2[i].y();
+    const double a2 = F(0, 0) * x1 + F(0, 1) * y1 + F(0, 2);  // F x1: line in image 2
+    const double b2 = F(1, 0) * x1 + F(1, 1) * y1 + F(1, 2);
+    const double c2 = F(2, 0) * x1 + F(2, 1) * y1 + F(2, 2);
+    const double a1 = F(0, 0) * x2 + F(1, 0) * y2 + F(2, 0);  // F^T x2: line in image 1
+    const double b1 = F(0, 1) * x2 + F(1, 1) * y2 + F(2, 1);
+    const double residual = std::abs(a2 * x2 + b2 * y2 + c2);
+    const double d = 0.5 * (distance(residual, a1, b1) + distance(residual, a2, b2));
     err[i] = d * d;
   }
   return err;
