@@ -3,6 +3,8 @@
 // list, label sets and a stateless hash; the int8 maps and their dot products are in
 // matcher/quantized_features.h (shared with the SGM cost volumes). Kept inline so the inner loops
 // see through them.
+#include <immintrin.h>
+
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
@@ -45,6 +47,57 @@ inline void storeCandidates(TopKMatches& out, int x, int y, const Candidate* c, 
   out.setCount(x, y, n);
 }
 
+// The value of rank k (0 = the largest) of a[0, m), 0 <= k < m; a is scratch (reordered).
+// Quickselect whose partition step is AVX-512 compress stores (16 floats per instruction, no
+// branch per element): std::nth_element's mispredicted compares on these short arrays
+// (100-400 candidates) were the search's and the aggregation's largest single cost. Without
+// AVX-512, std::nth_element. Values must not be NaN.
+inline float valueOfRank(float* a, int m, int k) {
+#if defined(__AVX512F__)
+  constexpr int kSmall = 48;  // below this the plain selection wins
+  thread_local std::vector<float> buffers;
+  if (buffers.size() < 2 * (static_cast<size_t>(m) + 16)) buffers.resize(2 * (m + 16));
+  float* out[2] = {buffers.data(), buffers.data() + m + 16};
+  int side = 0;  // which output buffer the next partition writes (never the one being read)
+  while (m > kSmall) {
+    // Median of three as the pivot.
+    float p0 = a[0], p1 = a[m / 2], p2 = a[m - 1];
+    if (p0 < p1) std::swap(p0, p1);
+    if (p1 < p2) std::swap(p1, p2);
+    if (p0 < p1) std::swap(p0, p1);
+    const __m512 pivot = _mm512_set1_ps(p1);
+    float* greater = out[side];
+    float* less = a == out[side ^ 1] ? a : out[side ^ 1];  // written behind the reads: safe
+    int ng = 0, nl = 0;
+    for (int i = 0; i < m; i += 16) {
+      const __mmask16 valid =
+          m - i >= 16 ? __mmask16(0xFFFF) : static_cast<__mmask16>((1u << (m - i)) - 1);
+      const __m512 v = _mm512_maskz_loadu_ps(valid, a + i);
+      const __mmask16 gt = _mm512_mask_cmp_ps_mask(valid, v, pivot, _CMP_GT_OQ);
+      const __mmask16 lt = _mm512_mask_cmp_ps_mask(valid, v, pivot, _CMP_LT_OQ);
+      _mm512_mask_compressstoreu_ps(greater + ng, gt, v);
+      _mm512_mask_compressstoreu_ps(less + nl, lt, v);
+      ng += __builtin_popcount(gt);
+      nl += __builtin_popcount(lt);
+    }
+    const int ne = m - ng - nl;
+    if (k < ng) {
+      a = greater;
+      m = ng;
+    } else if (k < ng + ne) {
+      return p1;
+    } else {
+      k -= ng + ne;
+      a = less;
+      m = nl;
+    }
+    side = a == out[0] ? 1 : 0;
+  }
+#endif
+  std::nth_element(a, a + k, a + m, std::greater<float>());
+  return a[k];
+}
+
 // Moves the best n of c[0, size) to its front. sorted: fully ordered best first; otherwise
 // only the best is at [0] and the n-th best at [n - 1] (all a search's intermediate steps need:
 // sorting 30 entries per pixel costs more than the rest of an aggregation step).
@@ -57,8 +110,7 @@ inline void selectBest(Candidate* c, int size, int n, bool sorted) {
     thread_local std::vector<float> scores;
     scores.resize(static_cast<size_t>(size));
     for (int i = 0; i < size; ++i) scores[i] = c[i].score;
-    std::nth_element(scores.begin(), scores.begin() + (n - 1), scores.end(), std::greater<float>());
-    const float t = scores[n - 1];
+    const float t = valueOfRank(scores.data(), size, n - 1);
     int above = 0;
     for (int i = 0; i < size; ++i) {
       if (c[i].score > t) std::swap(c[above++], c[i]);

@@ -4,6 +4,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <random>
 #include <vector>
 
 #include <opencv2/core.hpp>
@@ -12,6 +13,8 @@
 #include "semantic_flow/error.h"
 #include "semantic_flow/matcher/census_descriptor.h"
 #include "semantic_flow/matcher/topk_matches.h"
+// Internal: the candidate selection shared by the searches and the aggregation.
+#include "../../src/matcher/match_kernels.h"
 
 using semantic_flow::censusDescriptor;
 using semantic_flow::Error;
@@ -404,4 +407,44 @@ TEST(Census, BadInputsThrow) {
   EXPECT_THROW(censusDescriptor(cv::Mat(5, 5, CV_8U, cv::Scalar(0)), even), Error);
   cv::Mat bgr(6, 7, CV_8UC3, cv::Scalar(10, 20, 30));
   EXPECT_EQ(censusDescriptor(bgr).width, 7);
+}
+
+// The candidate selection every search step and the aggregation run (match_kernels.h): the
+// vectorised rank selection against std::nth_element, and selectBest against a full sort by
+// the candidates' order (score, then label), on short arrays with and without ties.
+TEST(TopK, CandidateSelectionEqualsAFullSort) {
+  namespace d = semantic_flow::detail;
+  std::mt19937 rng(7);
+  for (int trial = 0; trial < 3000; ++trial) {
+    const int m = 1 + static_cast<int>(rng() % 700);
+    const bool ties = trial % 2 == 0;  // few distinct values: many ties at every rank
+    std::vector<d::Candidate> c(m);
+    for (int i = 0; i < m; ++i) {
+      const float v = ties ? static_cast<float>(rng() % 7) - 3.f
+                           : std::uniform_real_distribution<float>(-5.f, 5.f)(rng);
+      c[i] = {v, static_cast<int32_t>(rng() % 100000)};
+    }
+    const int k = static_cast<int>(rng() % m);
+    std::vector<float> values(m), reference(m);
+    for (int i = 0; i < m; ++i) values[i] = reference[i] = c[i].score;
+    std::nth_element(reference.begin(), reference.begin() + k, reference.end(),
+                     std::greater<float>());
+    ASSERT_EQ(d::valueOfRank(values.data(), m, k), reference[k]) << "m " << m << " k " << k;
+
+    const int n = 1 + static_cast<int>(rng() % std::min(m, 40));
+    std::vector<d::Candidate> sorted = c;
+    std::sort(sorted.begin(), sorted.end());
+    for (bool full : {true, false}) {
+      std::vector<d::Candidate> got = c;
+      d::selectBest(got.data(), m, n, full);
+      ASSERT_EQ(got[0].label, sorted[0].label);
+      ASSERT_EQ(got[n - 1].label, sorted[n - 1].label) << "m " << m << " n " << n;
+      std::vector<d::Candidate> best(got.begin(), got.begin() + n);
+      std::sort(best.begin(), best.end());
+      for (int i = 0; i < n; ++i) ASSERT_EQ(best[i].label, sorted[i].label);
+      if (full) {
+        for (int i = 0; i < n; ++i) ASSERT_EQ(got[i].label, sorted[i].label);
+      }
+    }
+  }
 }
