@@ -103,7 +103,7 @@ inline float valueOfRank(float* a, int m, int k) {
 // sorting 30 entries per pixel costs more than the rest of an aggregation step).
 // The n-th best score is found on the bare floats first (a branch-free comparison on half the
 // bytes; the tie-broken pair order was the search's largest single cost), then the candidates
-// above it are moved forward and ties at it are resolved by label.
+// above it are collected and ties at it are resolved by label. c[n, size) is left unspecified.
 inline void selectBest(Candidate* c, int size, int n, bool sorted) {
   if (n <= 0) return;
   if (n < size) {
@@ -111,16 +111,23 @@ inline void selectBest(Candidate* c, int size, int n, bool sorted) {
     scores.resize(static_cast<size_t>(size));
     for (int i = 0; i < size; ++i) scores[i] = c[i].score;
     const float t = valueOfRank(scores.data(), size, n - 1);
-    int above = 0;
+    // The candidates at or above t, collected branch-free (the swaps' mispredicted branches
+    // cost as much as the selection); more than n only when several share the score t.
+    thread_local std::vector<Candidate> kept;
+    kept.resize(static_cast<size_t>(size));
+    Candidate* k = kept.data();
+    int m = 0;
     for (int i = 0; i < size; ++i) {
-      if (c[i].score > t) std::swap(c[above++], c[i]);
+      k[m] = c[i];
+      m += c[i].score >= t;
     }
-    int tied = above;
-    for (int i = above; i < size; ++i) {
-      if (c[i].score == t) std::swap(c[tied++], c[i]);
+    if (m > n) {
+      const int above = static_cast<int>(
+          std::partition(k, k + m, [t](const Candidate& a) { return a.score > t; }) - k);
+      // [above, m) hold score t; the smallest labels among them fill the remaining places.
+      std::nth_element(k + above, k + (n - 1), k + m);
     }
-    // [above, tied) hold score t; the smallest labels among them fill the remaining places.
-    if (tied > n) std::nth_element(c + above, c + (n - 1), c + tied);
+    std::copy(k, k + n, c);
   }
   if (sorted) {
     std::sort(c, c + n);
