@@ -54,7 +54,7 @@ inline void storeCandidates(TopKMatches& out, int x, int y, const Candidate* c, 
 // AVX-512, std::nth_element. Values must not be NaN.
 inline float valueOfRank(float* a, int m, int k) {
 #if defined(__AVX512F__)
-  constexpr int kSmall = 48;  // below this the plain selection wins
+  constexpr int kSmall = 16;  // one register: ranks by counting
   thread_local std::vector<float> buffers;
   if (buffers.size() < 2 * (static_cast<size_t>(m) + 16)) buffers.resize(2 * (m + 16));
   float* out[2] = {buffers.data(), buffers.data() + m + 16};
@@ -92,6 +92,14 @@ inline float valueOfRank(float* a, int m, int k) {
       m = nl;
     }
     side = a == out[0] ? 1 : 0;
+  }
+  // At most 16 left, one register: a[j] has the ranks [#greater, #greater-or-equal).
+  const __mmask16 valid = static_cast<__mmask16>((1u << m) - 1);
+  const __m512 v = _mm512_maskz_loadu_ps(valid, a);
+  for (int j = 0; j < m; ++j) {
+    const __m512 b = _mm512_set1_ps(a[j]);
+    if (__builtin_popcount(_mm512_mask_cmp_ps_mask(valid, v, b, _CMP_GT_OQ)) > k) continue;
+    if (__builtin_popcount(_mm512_mask_cmp_ps_mask(valid, v, b, _CMP_GE_OQ)) > k) return a[j];
   }
 #endif
   std::nth_element(a, a + k, a + m, std::greater<float>());

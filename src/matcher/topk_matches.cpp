@@ -257,20 +257,26 @@ SearchWindow halve(const SearchWindow& w) {
 
 // Per-stripe scratch of the fast search: the labels seen for the current pixel (a small hash
 // set, nothing is cleared between pixels), its scored candidates and the ones still to score.
+// Both lists are fixed-size arrays written by index: push_back of a braced temporary made GCC
+// store its fields separately and reload them as one wider word, a store-forwarding stall that
+// was a sixth of the finest level's time.
 class Scratch {
  public:
-  // `max_offers`: a bound on the labels one pixel can be offered.
-  explicit Scratch(int max_offers) : seen_(max_offers) {
-    scored.reserve(1024);
-    pending_.reserve(1024);
-  }
+  // `max_offers`: a bound on the labels one pixel can be offered (its own included).
+  explicit Scratch(int max_offers) : seen_(max_offers), scored_(max_offers), pending_(max_offers) {}
   void nextPixel() {
     seen_.clear();
-    scored.clear();
-    pending_.clear();
+    n_scored_ = 0;
+    n_pending_ = 0;
   }
   // True the first time `label` is seen for the current pixel.
   bool visit(int32_t label) { return seen_.insert(label); }
+  // A candidate whose score is already known (the pixel's own list); `label` must be visited.
+  void addScored(float score, int32_t label) {
+    Candidate& c = scored_[n_scored_++];
+    c.score = score;
+    c.label = label;
+  }
   // Label (dx, dy) for pixel (x, y), queued if it is new for this pixel, inside the window and
   // lands inside the second image.
   void offer(const Level& lv, int x, int y, int dx, int dy) {
@@ -279,39 +285,41 @@ class Scratch {
     const int y2 = y + dy;
     if (x2 < 0 || y2 < 0 || x2 >= lv.width() || y2 >= lv.height()) return;
     const int32_t label = lv.window.label(dx, dy);
-    if (visit(label)) pending_.push_back({label, x2, y2});
+    if (visit(label)) {
+      Pending& p = pending_[n_pending_++];
+      p.label = label;
+      p.x2 = x2;
+      p.y2 = y2;
+    }
   }
-  // Scores the queued labels four at a time and appends them to `scored`.
+  // Scores the queued labels four at a time and appends them to the scored ones.
   void scorePending(const Level& lv, int x, int y) {
     const uint8_t* a = lv.first.at(x, y);
     const uint8_t* as[4] = {a, a, a, a};
-    const size_t n = pending_.size();
-    for (size_t i = 0; i < n; i += 4) {
+    const int n = n_pending_;
+    for (int i = 0; i < n; i += 4) {
       const uint8_t* bs[4];
-      for (size_t j = 0; j < 4; ++j) {
+      for (int j = 0; j < 4; ++j) {
         const Pending& p = pending_[std::min(i + j, n - 1)];
         bs[j] = lv.second.at(p.x2, p.y2);
       }
       int32_t dots[4];
       detail::dotU8S8x4(as, bs, lv.first.stride, dots);
-      for (size_t j = 0; j < 4 && i + j < n; ++j) {
+      for (int j = 0; j < 4 && i + j < n; ++j) {
         const Pending& p = pending_[i + j];
-        scored.push_back({lv.score(dots[j], p.x2, p.y2), p.label});
+        addScored(lv.score(dots[j], p.x2, p.y2), p.label);
       }
     }
-    pending_.clear();
+    n_pending_ = 0;
   }
   // Scores what is queued and keeps the best k as pixel (x, y) of `out` (see selectBest for
   // `sorted`).
   void store(const Level& lv, int x, int y, TopKMatches& out, bool sorted) {
     scorePending(lv, x, y);
-    const int size = static_cast<int>(scored.size());
-    const int n = std::min(out.k(), size);
-    detail::selectBest(scored.data(), size, n, sorted);
-    detail::storeCandidates(out, x, y, scored.data(), n);
+    const int n = std::min(out.k(), n_scored_);
+    detail::selectBest(scored_.data(), n_scored_, n, sorted);
+    detail::storeCandidates(out, x, y, scored_.data(), n);
   }
-
-  std::vector<Candidate> scored;
 
  private:
   struct Pending {
@@ -319,7 +327,9 @@ class Scratch {
     int x2, y2;
   };
   detail::LabelSet seen_;
+  std::vector<Candidate> scored_;
   std::vector<Pending> pending_;
+  int n_scored_ = 0, n_pending_ = 0;
 };
 
 // Level l from the parent level l+1: each parent label D becomes 2D + {-r..r}^2.
@@ -375,7 +385,7 @@ void propagate(const Level& lv, const TopKMatches& in, int samples, uint64_t see
             const float* own_s = in.scores(x, y);
             for (int i = 0; i < n; ++i) {
               s.visit(own[i]);
-              s.scored.push_back({own_s[i], own[i]});
+              s.addScored(own_s[i], own[i]);
             }
             const int nx[4] = {x - 1, x + 1, x, x};
             const int ny[4] = {y, y, y - 1, y + 1};
