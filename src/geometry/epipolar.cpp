@@ -54,14 +54,6 @@ double epipolarDistance(const Eigen::Matrix3d& F, const Eigen::Vector2d& p1,
   return pointLineDistance(F * p1.homogeneous(), p2.homogeneous());
 }
 
-double symmetricEpipolarDistance(const Eigen::Matrix3d& F, const Eigen::Vector2d& p1,
-                                 const Eigen::Vector2d& p2) {
-  if (isZero(F)) return 0.0;
-  const double d2 = pointLineDistance(F * p1.homogeneous(), p2.homogeneous());
-  const double d1 = pointLineDistance(F.transpose() * p2.homogeneous(), p1.homogeneous());
-  return 0.5 * (d1 + d2);
-}
-
 double sampsonDistance(const Eigen::Matrix3d& F, const Eigen::Vector2d& p1,
                        const Eigen::Vector2d& p2) {
   if (isZero(F)) return 0.0;

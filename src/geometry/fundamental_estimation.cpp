@@ -253,42 +253,16 @@ const char* toString(FitStatus status) {
 
 namespace {
 
-// symmetricEpipolarDistance squared, inlined for RANSAC's inner loop (hypotheses x matches; 10 %
-// of a pipeline profile): both distances share the residual x2^T F x1, and the line norms use
-// sqrt instead of std::hypot, whose overflow care made it 6 % alone (line coefficients of a
-// unit-norm F on pixel coordinates are far from overflow). Same values up to rounding. F must
-// not be zero (symmetricEpipolarDistance's 0 for it is the caller's).
-inline double squaredSymmetricError(const Eigen::Matrix3d& F, const Eigen::Vector2d& p1,
-                                    const Eigen::Vector2d& p2) {
-  const auto distance = [](double residual, double a, double b) {
-    const double n2 = a * a + b * b;
-    return n2 > 1e-300 ? residual / std::sqrt(n2) : std::numeric_limits<double>::infinity();
-  };
-  const double x1 = p1.x(), y1 = p1.y(), x2 = p2.x(), y2 = p2.y();
-  const double a2 = F(0, 0) * x1 + F(0, 1) * y1 + F(0, 2);  // F x1: line in image 2
-  const double b2 = F(1, 0) * x1 + F(1, 1) * y1 + F(1, 2);
-  const double c2 = F(2, 0) * x1 + F(2, 1) * y1 + F(2, 2);
-  const double a1 = F(0, 0) * x2 + F(1, 0) * y2 + F(2, 0);  // F^T x2: line in image 1
-  const double b1 = F(0, 1) * x2 + F(1, 1) * y2 + F(2, 1);
-  const double residual = std::abs(a2 * x2 + b2 * y2 + c2);
-  const double d = 0.5 * (distance(residual, a1, b1) + distance(residual, a2, b2));
-  return d * d;
-}
-
-bool isZero(const Eigen::Matrix3d& F) {
-  return F.cwiseAbs().maxCoeff() == 0.0;
-}
-
-// Whether the median of F's squared errors on (p1, p2) (median() above: the element at
-// position n / 2) could be below `bound`, decided without the median: it is not once
-// n - n / 2 errors are >= bound. Most RANSAC hypotheses fail after about half the matches.
+// Whether the median of F's squared symmetric errors on (p1, p2) (median() above: the element at
+// position n / 2) could be below `bound`, decided without the median: it is not once n - n / 2
+// errors are >= bound. Most RANSAC hypotheses fail after about half the matches.
 bool medianMayBeBelow(const Eigen::Matrix3d& F, const std::vector<Eigen::Vector2d>& p1,
                       const std::vector<Eigen::Vector2d>& p2, double bound) {
-  if (isZero(F)) return 0.0 < bound;
   const size_t limit = p1.size() - p1.size() / 2;
   size_t at_or_above = 0;
   for (size_t i = 0; i < p1.size(); ++i) {
-    if (squaredSymmetricError(F, p1[i], p2[i]) >= bound && ++at_or_above >= limit) return false;
+    const double d = symmetricEpipolarDistance(F, p1[i], p2[i]);
+    if (d * d >= bound && ++at_or_above >= limit) return false;
   }
   return true;
 }
@@ -298,9 +272,11 @@ bool medianMayBeBelow(const Eigen::Matrix3d& F, const std::vector<Eigen::Vector2
 std::vector<double> squaredEpipolarErrors(const Eigen::Matrix3d& F,
                                           const std::vector<Eigen::Vector2d>& p1,
                                           const std::vector<Eigen::Vector2d>& p2) {
-  std::vector<double> err(p1.size(), 0.0);
-  if (isZero(F)) return err;  // as symmetricEpipolarDistance
-  for (size_t i = 0; i < p1.size(); ++i) err[i] = squaredSymmetricError(F, p1[i], p2[i]);
+  std::vector<double> err(p1.size());
+  for (size_t i = 0; i < p1.size(); ++i) {
+    const double d = symmetricEpipolarDistance(F, p1[i], p2[i]);
+    err[i] = d * d;
+  }
   return err;
 }
 

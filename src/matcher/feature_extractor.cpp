@@ -2,7 +2,6 @@
 
 #include <algorithm>
 #include <cstring>
-#include <limits>
 
 #include <ATen/core/dispatch/Dispatcher.h>
 #include <torch/torch.h>
@@ -82,11 +81,6 @@ std::vector<Int8Layer> packInt8(const std::vector<torch::Tensor>& weights,
   return layers;
 }
 
-// Values below the smallest normal float (subnormals) set to zero.
-torch::Tensor flushSubnormal(const torch::Tensor& t) {
-  return t.masked_fill(t.abs() < std::numeric_limits<float>::min(), 0.0);
-}
-
 }  // namespace
 
 struct FeatureExtractor::Impl {
@@ -150,8 +144,10 @@ FeatureExtractor::FeatureExtractor(const std::string& model_path, FeatureExtract
     // towards zero, and after ~12k iterations they are subnormal floats, on which the fp32
     // convolutions ran 30x slower (127 s instead of ~4 s per 1242x375 image; bf16 and int8
     // kernels flush them by themselves). Zero is what they contribute anyway.
-    const torch::Tensor w = flushSubnormal(net->convs()[i]->weight * scale.view({-1, 1, 1, 1}));
-    const torch::Tensor b = flushSubnormal(bn->bias - bn->running_mean * scale);
+    torch::Tensor w = net->convs()[i]->weight * scale.view({-1, 1, 1, 1});
+    torch::Tensor b = bn->bias - bn->running_mean * scale;
+    flushSubnormal(w);
+    flushSubnormal(b);
     impl_->weights.push_back(w.to(impl_->dtype).contiguous(at::MemoryFormat::ChannelsLast));
     impl_->biases.push_back(b.to(impl_->dtype).contiguous());
   }

@@ -211,17 +211,19 @@ float absQuantile(const torch::Tensor& t, double quantile) {
 
 }  // namespace
 
-int64_t flushSubnormalParameters(FeatureNetwork& net) {
+int64_t flushSubnormal(torch::Tensor& t) {
+  if (!t.defined() || !t.is_floating_point()) return 0;
   torch::NoGradGuard no_grad;
+  const torch::Tensor tiny = (t.abs() < std::numeric_limits<float>::min()) & (t != 0);
+  const int64_t n = tiny.sum().item<int64_t>();
+  t.masked_fill_(tiny, 0.0);
+  return n;
+}
+
+int64_t flushSubnormalParameters(FeatureNetwork& net) {
   int64_t flushed = 0;
-  const auto flush = [&flushed](torch::Tensor& t) {
-    if (!t.defined() || !t.is_floating_point()) return;
-    const torch::Tensor tiny = (t.abs() < std::numeric_limits<float>::min()) & (t != 0);
-    flushed += tiny.sum().item<int64_t>();
-    t.masked_fill_(tiny, 0.0);
-  };
-  for (torch::Tensor& p : net->parameters()) flush(p);
-  for (torch::Tensor& b : net->buffers()) flush(b);
+  for (torch::Tensor& p : net->parameters()) flushed += flushSubnormal(p);
+  for (torch::Tensor& b : net->buffers()) flushed += flushSubnormal(b);
   return flushed;
 }
 

@@ -7,6 +7,9 @@
 // coordinates. The essential matrix is E = [t]x R and the fundamental matrix
 // F = K2^-T [t]x R K1^-1, so that x2^T F x1 = 0 for homogeneous pixels x1 = (u1, v1, 1) of image
 // 1 and x2 of image 2 (pixel coordinates as OpenCV's: integer values at pixel centres).
+#include <cmath>
+#include <limits>
+
 #include <Eigen/Core>
 
 #include "semantic_flow/geometry/rigid_motion.h"
@@ -36,9 +39,26 @@ inline Eigen::Matrix3d fundamentalFromMotion(const Eigen::Matrix3d& K, const Rig
 double epipolarDistance(const Eigen::Matrix3d& F, const Eigen::Vector2d& p1,
                         const Eigen::Vector2d& p2);
 // Symmetric variant: the mean of the distance of p2 from F p1 (image 2) and of p1 from F^T p2
-// (image 1).
-double symmetricEpipolarDistance(const Eigen::Matrix3d& F, const Eigen::Vector2d& p1,
-                                 const Eigen::Vector2d& p2);
+// (image 1); 0 for a zero F, +inf when either is not a line. Inline because RANSAC ranks every
+// hypothesis with it over thousands of matches (10 % of a pipeline profile out of line, with
+// std::hypot): both distances share the residual x2^T F x1, and the line norms use sqrt (line
+// coefficients of a unit-norm F on pixel coordinates are far from overflow).
+inline double symmetricEpipolarDistance(const Eigen::Matrix3d& F, const Eigen::Vector2d& p1,
+                                        const Eigen::Vector2d& p2) {
+  if (F.cwiseAbs().maxCoeff() == 0.0) return 0.0;
+  const auto distance = [](double residual, double a, double b) {
+    const double n2 = a * a + b * b;
+    return n2 > 1e-300 ? residual / std::sqrt(n2) : std::numeric_limits<double>::infinity();
+  };
+  const double x1 = p1.x(), y1 = p1.y(), x2 = p2.x(), y2 = p2.y();
+  const double a2 = F(0, 0) * x1 + F(0, 1) * y1 + F(0, 2);  // F x1: line in image 2
+  const double b2 = F(1, 0) * x1 + F(1, 1) * y1 + F(1, 2);
+  const double c2 = F(2, 0) * x1 + F(2, 1) * y1 + F(2, 2);
+  const double a1 = F(0, 0) * x2 + F(1, 0) * y2 + F(2, 0);  // F^T x2: line in image 1
+  const double b1 = F(0, 1) * x2 + F(1, 1) * y2 + F(2, 1);
+  const double residual = std::abs(a2 * x2 + b2 * y2 + c2);
+  return 0.5 * (distance(residual, a1, b1) + distance(residual, a2, b2));
+}
 // First-order geometric error (Sampson distance, in pixels).
 double sampsonDistance(const Eigen::Matrix3d& F, const Eigen::Vector2d& p1,
                        const Eigen::Vector2d& p2);

@@ -97,6 +97,8 @@ struct Int8Calibration {
 // them ran ~30x slower (127 s instead of ~5 s per 1242x375 image). At that size they
 // contribute nothing. (bf16 and int8 kernels flush them by themselves.)
 int64_t flushSubnormalParameters(FeatureNetwork& net);
+// The same for one floating-point tensor (in place); returns how many values it zeroed.
+int64_t flushSubnormal(torch::Tensor& t);
 
 // Measures the ranges with fp32 forward passes over the images, padded as FeatureExtractor
 // pads them. A quantile below 1 ignores the rare extreme activations that would otherwise
