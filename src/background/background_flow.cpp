@@ -395,10 +395,9 @@ CheckScores scoreOnMatches(const FlowField& m, const cv::Mat& foreground,
     a.swap(sa);
     b.swap(sb);
   }
+  // percentile(., 0.5) picks element n / 2, the median the F / E choice was measured with.
   auto median = [&](const Eigen::Matrix3d& F) {
-    std::vector<double> e = squaredEpipolarErrors(F, a, b);
-    std::nth_element(e.begin(), e.begin() + static_cast<std::ptrdiff_t>(e.size() / 2), e.end());
-    return std::sqrt(e[e.size() / 2]);
+    return std::sqrt(percentile(squaredEpipolarErrors(F, a, b), 0.5));
   };
   c.n = static_cast<int>(a.size());
   c.median_a = median(F_a);
