@@ -401,6 +401,7 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
   t0 = Clock::now();
   ObjectFlowInputs object_inputs;
   if (bg.status == BackgroundStatus::kOk) object_inputs.background_F = bg.F_used;
+  object_inputs.intrinsics_known = a.intrinsics_known;
   // Features of shrunk copies of both frames for the scale-adaptive object costs.
   if (!ids.empty() && !options_.object_scales.empty()) {
     const auto tf = Clock::now();

@@ -104,6 +104,13 @@ void addPipelineArguments(CliArgs& args) {
       .option("object-min-threshold", "PX",
               "objects' RANSAC threshold at least this many input-image pixels (0 = off)", false,
               std::to_string(d.object_min_threshold_input_px))
+      .option("disparity-margin", "PX",
+              "objects' disparity range: the inlier matches' quantiles widened by this many "
+              "processing-image pixels on each side",
+              false, std::to_string(d.object.disparity_margin_px))
+      .option("disparity-percentile", "Q",
+              "objects' disparity range from the Q..1-Q quantiles of the inlier matches", false,
+              std::to_string(d.object.disparity_percentile))
       .option("object-scales", "LIST|none",
               "shrink factors of the scale-adaptive object costs, comma-separated (none = the "
               "paper's plain costs)",
@@ -152,6 +159,12 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   o.background.planes.superpixel_size = args.getInt("superpixel-size");
   o.background.extrapolation_samples = args.getInt("extrapolation-samples");
   o.object_scales = parseScales(args.get("object-scales"));
+  o.object.disparity_margin_px = static_cast<float>(args.getDouble("disparity-margin"));
+  o.object.disparity_percentile = args.getDouble("disparity-percentile");
+  if (!(o.object.disparity_margin_px >= 0) || !(o.object.disparity_percentile >= 0) ||
+      !(o.object.disparity_percentile < 0.5)) {
+    throw Error("--disparity-margin must be >= 0 and --disparity-percentile in [0, 0.5)");
+  }
   o.object_min_threshold_input_px = args.getDouble("object-min-threshold");
   if (!(o.object_min_threshold_input_px >= 0)) throw Error("--object-min-threshold must be >= 0");
   if (o.topk.k < 1 || o.aggregation.window < 1 || o.aggregation.window % 2 == 0) {

@@ -163,6 +163,19 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
   }
   r.confident_matches = static_cast<int>(p1.size());
   r.fit = estimateFundamental(p1, p2, o.fundamental);
+  // The 8-point F is undetermined when the matches are (nearly) coplanar -- one side of a car --
+  // while Nister's 5-point essential matrix is not: with calibrated intrinsics it rescues such
+  // objects before they fall back (measured with sf_object_bench on the validation scenes).
+  // Only as a rescue: when both fit, the free F's lower median wins the comparison anyway.
+  if (!r.fit.ok() && o.essential_hypothesis && in.intrinsics_known) {
+    FundamentalOptions eo = o.fundamental;
+    eo.homography_inlier_fraction = 0;  // a plane does not make E degenerate
+    const EssentialFit e = estimateEssential(p1, p2, K, eo);
+    if (e.ok()) {
+      r.fit = e;  // its EpipolarFit part: F = K^-T E K^-1, inliers, residuals, status
+      r.essential_F = true;
+    }
+  }
   if (o.background_hypothesis && background_F.allFinite() && background_F.norm() > 0) {
     EpipolarFit bg =
         scoreBackgroundF(background_F, p1, p2, o.fundamental, std::max(8, o.min_background_matches),
@@ -237,7 +250,7 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
   }
   r.status = ObjectFlowStatus::kOk;
   std::ostringstream text;
-  text << "ok: " << (r.background_F ? "background " : "")
+  text << "ok: " << (r.background_F ? "background " : "") << (r.essential_F ? "essential " : "")
        << (r.held_out_background ? "(held-out matches) " : "") << "F from " << r.fit.num_inliers
        << "/" << r.fit.num_matches << " matches, rms " << r.fit.inlier_rms_px << " px; "
        << steps.size() << " labels [" << r.disparity_min << ", " << r.disparity_max << "] px; kept "

@@ -179,6 +179,33 @@ TEST(ObjectFlow, EmptyMaskAndBadSizes) {
   EXPECT_THROW(sf::estimateObjectFlow(f, f, cv::Mat::zeros(10, 10, CV_8U), m, s.K, 1), sf::Error);
 }
 
+TEST(ObjectFlow, APlanarObjectIsRescuedByTheEssentialMatrixWhenCalibrated) {
+  // One flat side of a car: every match obeys a homography, so the 8-point F is undetermined
+  // (Degenerate) and the object would fall back; Nister's 5-point E is not degenerate on a
+  // plane, and with calibrated intrinsics its lines carry the true matches.
+  PlaneScene s(sf::RigidMotion(sf::rotationY(0.02), Eigen::Vector3d(0.6, 0.0, -1.2)));
+  s.a = 0.0;  // the plane Z = d
+  const sf::FeatureMap f1 = s.features(false), f2 = s.features(true);
+  const sf::FlowField m = s.matches(3, 0.2);
+  const sf::ObjectFlowResult guessed = sf::estimateObjectFlow(f1, f2, s.mask(), m, s.K, 2);
+  EXPECT_EQ(guessed.status, sf::ObjectFlowStatus::kFallback) << guessed.status_text;
+  EXPECT_EQ(guessed.fit.status, sf::FitStatus::Degenerate) << guessed.status_text;
+  sf::ObjectFlowInputs in;
+  in.intrinsics_known = true;
+  const sf::ObjectFlowResult r = sf::estimateObjectFlow(f1, f2, s.mask(), m, s.K, 2, {}, in);
+  ASSERT_EQ(r.status, sf::ObjectFlowStatus::kOk) << r.status_text;
+  EXPECT_TRUE(r.essential_F) << r.status_text;
+  double fl = 0, epe = 0, density = 0;
+  score(s, r.flow, &fl, &epe, &density);
+  EXPECT_LT(fl, 1.0) << r.status_text;
+  EXPECT_LT(epe, 0.5) << r.status_text;
+  EXPECT_GT(density, 60.0) << r.status_text;
+  sf::ObjectFlowOptions off;
+  off.essential_hypothesis = false;
+  EXPECT_EQ(sf::estimateObjectFlow(f1, f2, s.mask(), m, s.K, 2, off, in).status,
+            sf::ObjectFlowStatus::kFallback);
+}
+
 TEST(ObjectFlow, TooFewMatchesForAFitStillConfirmTheBackgroundF) {
   // A parked car moves with the background: the background's F is its F, and a dozen matches
   // (too few to fit F themselves) suffice to check it.

@@ -31,8 +31,11 @@ struct ObjectFlowOptions {
   SgmParams sgm;                   // P1 = 32, P2 = 256, paths
   // Disparity range: the disparity_percentile..(1 - disparity_percentile) quantiles of the
   // inlier matches' disparities, widened by disparity_margin_px on each side; at most
-  // max_labels labels (coarser steps beyond).
-  float disparity_margin_px = 12.f;
+  // max_labels labels (coarser steps beyond). The margin is wide because the confident matches
+  // of a big close object gather on its far, textured parts and miss its largest disparities
+  // (sf_object_bench, 8 validation scenes: dense Fl-fg 33.5 % at 12 px, 32.4 % at 24 px, 32.2 %
+  // at 32 px for 16 % more time per object).
+  float disparity_margin_px = 24.f;
   double disparity_percentile = 0.05;
   int max_labels = 192;
   // Left-right check: round-trip tolerance in pixels.
@@ -62,6 +65,9 @@ struct ObjectFlowOptions {
   // truncated at the RANSAC threshold): the background's F is taken when it explains the
   // held-out matches at least as well (cross-validated model selection).
   bool held_out_selection = true;
+  // With calibrated intrinsics (ObjectFlowInputs::intrinsics_known), an object whose 8-point
+  // fit failed tries the 5-point essential matrix (estimateEssential) before falling back.
+  bool essential_hypothesis = true;
 };
 
 struct ObjectFlowResult {
@@ -71,6 +77,7 @@ struct ObjectFlowResult {
   EpipolarFit fit;                   // F and its RANSAC statistics (also on fallback)
   bool background_F = false;         // fit.F is the background's F (see ObjectFlowOptions)
   bool held_out_background = false;  // ... chosen by the held-out comparison
+  bool essential_F = false;          // fit.F is the 5-point E's (the 8-point fit had failed)
   Eigen::Vector2d epipole = Eigen::Vector2d::Zero();  // image 2, pixels (if finite)
   bool epipole_at_infinity = false;
   int pixels = 0;             // mask pixels
@@ -87,6 +94,8 @@ struct ObjectFlowInputs {
   // The background's F (x2^T F x1 = 0, same scale as the features), or zero when there is none
   // (see ObjectFlowOptions::background_hypothesis).
   Eigen::Matrix3d background_F = Eigen::Matrix3d::Zero();
+  // K is the camera's calibration, not a guess (see ObjectFlowOptions::essential_hypothesis).
+  bool intrinsics_known = false;
   // Features of shrunk copies of frame 1 / frame 2 for scale-adaptive costs
   // (buildEpipolarCostVolume), or empty.
   std::vector<ScaledFeatures> levels1, levels2;
