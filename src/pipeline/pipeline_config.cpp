@@ -93,6 +93,10 @@ void addPipelineArguments(CliArgs& args) {
       .option("p1", "P1", "SGM small-step penalty (paper: 32)", false,
               std::to_string(d.object.sgm.p1))
       .option("p2", "P2", "SGM jump penalty (paper: 256)", false, std::to_string(d.object.sgm.p2))
+      .option("background-cost-scale", "X",
+              "background SGM cost units per unit of network score (objects: 32; smaller = "
+              "smoother; census features keep 256)",
+              false, std::to_string(d.background.cost.cost_per_score))
       .option("ransac-threshold", "PX", "RANSAC inlier distance to the epipolar line", false,
               std::to_string(d.object.fundamental.inlier_threshold_px))
       .option("mask-erosion", "PX", "erode (>0) / dilate (<0) instance masks", false,
@@ -149,6 +153,8 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
     sgm->p1 = args.getInt("p1");
     sgm->p2 = args.getInt("p2");
   }
+  o.background.cost.cost_per_score = static_cast<float>(args.getDouble("background-cost-scale"));
+  if (!(o.background.cost.cost_per_score > 0)) throw Error("--background-cost-scale must be > 0");
   o.object.fundamental.inlier_threshold_px = args.getDouble("ransac-threshold");
   o.background.fundamental.inlier_threshold_px = args.getDouble("ransac-threshold");
   o.object.cost.aggregation_iterations = o.aggregation.iterations;

@@ -288,8 +288,8 @@ int main(int argc, char** argv) {
     args.option("model", "FILE", "feature network (default: census descriptor)");
     args.option("max-pairs", "N", "at most N pairs of the set (0 = all)", false, "0");
     args.option("cost-per-score", "X",
-                "SGM cost units per unit of feature score (network logits: 32; census "
-                "similarity: 128; default by features)",
+                "SGM cost units per unit of feature score (network logits: the pipeline's "
+                "background default; census similarity: 128; default by features)",
                 false, "0");
     args.option("out", "DIR", "write each pair's flows (KITTI PNG: <id>_sgm/_extrapolated/_dense)");
     args.flag("use-essential", "flow from E (with calib) instead of F");
@@ -306,9 +306,9 @@ int main(int argc, char** argv) {
     }
     if (args.has("input")) {
       // Census scores are similarities in [-1, 1]: the kernel's 128 units per unit; network
-      // scores are logits: the cost volume's default 32.
+      // scores are logits: BackgroundFlowOptions' default.
       double cps = args.getDouble("cost-per-score");
-      if (cps <= 0) cps = feats.net ? 32.0 : 128.0;
+      if (cps <= 0) cps = feats.net ? sf::BackgroundFlowOptions().cost.cost_per_score : 128.0;
       feats.name += ", " + std::to_string(cps) + " cost units / score";
       runSet(args, feats, cps);
     }

@@ -26,6 +26,9 @@ struct Street {
   cv::Size size{320, 120};
   Eigen::Matrix3d K;
   sf::RigidMotion motion;
+  // Channels of amplitude 1/2: a true match scores dim / 8 = 2 above an uncorrelated one on
+  // average, a contrast of the order of the network's logits, in whose units the background's
+  // cost scale (BackgroundFlowOptions::cost) is set.
   int dim = 16;
   std::vector<Eigen::Vector4d> freq;  // per channel (fx, fy, fz, phase)
 
@@ -100,7 +103,7 @@ struct Street {
         const Eigen::Vector3d X = second ? hit2(x, y) : hit1(x, y);
         float* out = f.at(x, y);
         for (int c = 0; c < dim; ++c)
-          out[c] = static_cast<float>(std::sin(freq[c].head<3>().dot(X) + freq[c](3)) / 4.0);
+          out[c] = static_cast<float>(std::sin(freq[c].head<3>().dot(X) + freq[c](3)) / 2.0);
       }
     }
     return f;
