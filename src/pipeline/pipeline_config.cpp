@@ -94,9 +94,13 @@ void addPipelineArguments(CliArgs& args) {
               std::to_string(d.object.sgm.p1))
       .option("p2", "P2", "SGM jump penalty (paper: 256)", false, std::to_string(d.object.sgm.p2))
       .option("background-cost-scale", "X",
-              "background SGM cost units per unit of network score (objects: 32; smaller = "
-              "smoother; census features keep 256)",
+              "background SGM cost units per unit of network score (smaller = smoother; census "
+              "features keep 256)",
               false, std::to_string(d.background.cost.cost_per_score))
+      .option("object-cost-scale", "X",
+              "objects' SGM cost units per unit of network score (smaller = smoother; census "
+              "features keep 256)",
+              false, std::to_string(d.object.cost.cost_per_score))
       .option("ransac-threshold", "PX", "RANSAC inlier distance to the epipolar line", false,
               std::to_string(d.object.fundamental.inlier_threshold_px))
       .option("mask-erosion", "PX", "erode (>0) / dilate (<0) instance masks", false,
@@ -154,7 +158,10 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
     sgm->p2 = args.getInt("p2");
   }
   o.background.cost.cost_per_score = static_cast<float>(args.getDouble("background-cost-scale"));
-  if (!(o.background.cost.cost_per_score > 0)) throw Error("--background-cost-scale must be > 0");
+  o.object.cost.cost_per_score = static_cast<float>(args.getDouble("object-cost-scale"));
+  if (!(o.background.cost.cost_per_score > 0) || !(o.object.cost.cost_per_score > 0)) {
+    throw Error("--background-cost-scale and --object-cost-scale must be > 0");
+  }
   o.object.fundamental.inlier_threshold_px = args.getDouble("ransac-threshold");
   o.background.fundamental.inlier_threshold_px = args.getDouble("ransac-threshold");
   o.object.cost.aggregation_iterations = o.aggregation.iterations;

@@ -75,13 +75,36 @@ EpipolarFit scoreBackgroundF(const Eigen::Matrix3d& F, const std::vector<cv::Poi
   return fit;
 }
 
-std::vector<float> rangeSteps(const std::vector<float>& disparities, const ObjectFlowOptions& o,
-                              float* lo_out, float* hi_out) {
-  const float lo = percentile(disparities, o.disparity_percentile) - o.disparity_margin_px;
-  const float hi = percentile(disparities, 1.0 - o.disparity_percentile) + o.disparity_margin_px;
-  *lo_out = lo;
-  *hi_out = hi;
-  return disparitySteps(lo, hi, o.max_labels);
+// The search's labels from the inlier matches' values along their lines: disparities in pixels,
+// or with a per-pixel scale (search.scale = delta_p) disparities divided by delta_p. Range: the
+// percentiles of ObjectFlowOptions widened by the margin (in pixels at the object's median
+// delta_p); spacing 1 px at the object's pixel farthest from the epipole. lo/hi come back in
+// pixels (at the median delta_p) for the status text.
+std::vector<float> labelSteps(const std::vector<float>& values, const EpipolarSearch& search,
+                              const ObjectFlowOptions& o, float* lo_px, float* hi_px) {
+  float unit_max = 1.f, unit_median = 1.f;  // pixels per label value
+  if (!search.scale.empty()) {
+    std::vector<float> deltas;
+    for (int y = 0; y < search.mask.rows; ++y) {
+      for (int x = 0; x < search.mask.cols; ++x) {
+        if (search.mask.at<uchar>(y, x)) deltas.push_back(search.scale.at<float>(y, x));
+      }
+    }
+    if (!deltas.empty()) {
+      unit_max = std::max(1.f, *std::max_element(deltas.begin(), deltas.end()));
+      unit_median = std::max(1.f, percentile(deltas, 0.5));
+    }
+  }
+  const float lo = percentile(values, o.disparity_percentile) * unit_median - o.disparity_margin_px;
+  const float hi =
+      percentile(values, 1.0 - o.disparity_percentile) * unit_median + o.disparity_margin_px;
+  *lo_px = lo;
+  *hi_px = hi;
+  // disparitySteps spaces 1 px in its own units: pixels at the farthest pixel.
+  const float to_far = unit_max / unit_median;
+  std::vector<float> steps = disparitySteps(lo * to_far, hi * to_far, o.max_labels);
+  for (float& v : steps) v /= unit_max;
+  return steps;
 }
 
 }  // namespace
@@ -201,30 +224,37 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
   const EpipolarLineField field(r.fit.F, size, K, mask);
   r.epipole_at_infinity = field.epipoleAtInfinity();
   r.epipole = field.epipole();
-  std::vector<float> d_fwd;
-  for (size_t i = 0; i < p1.size(); ++i) {
-    if (!r.fit.inliers[i]) continue;
-    const Eigen::Vector2d a(p1[i].x, p1[i].y), b(p2[i].x, p2[i].y);
-    d_fwd.push_back(static_cast<float>(field.disparity(a, b)));
-  }
-  const std::vector<float> steps = rangeSteps(d_fwd, o, &r.disparity_min, &r.disparity_max);
-
   // Forward: image 1 -> image 2 over the object's bounding box.
   const cv::Rect roi = cv::boundingRect(mask);
-  const EpipolarSearch search = makeEpipolarSearch(field, roi, mask(roi), steps, false);
+  auto inlier_pairs = [&](auto&& fn) {
+    for (size_t i = 0; i < p1.size(); ++i) {
+      if (r.fit.inliers[i])
+        fn(Eigen::Vector2d(p1[i].x, p1[i].y), Eigen::Vector2d(p2[i].x, p2[i].y));
+    }
+  };
+  const bool scaled = o.scaled_labels && !field.epipoleAtInfinity();
+  EpipolarSearch search = makeEpipolarSearch(field, roi, mask(roi), {0.f}, scaled);
+  {
+    std::vector<float> d_fwd;
+    inlier_pairs([&](const Eigen::Vector2d& a, const Eigen::Vector2d& b) {
+      d_fwd.push_back(static_cast<float>(field.disparity(a, b) / (scaled ? field.delta(a) : 1.0)));
+    });
+    search.steps = labelSteps(d_fwd, search, o, &r.disparity_min, &r.disparity_max);
+  }
   // Backward: image 2 -> image 1 over where the object landed, with the reverse geometry.
   auto make_backward = [&](const cv::Mat& mask2) {
     const EpipolarLineField back(r.fit.F.transpose(), size, K, mask2);
-    std::vector<float> d_bwd;
-    for (size_t i = 0; i < p1.size(); ++i) {
-      if (!r.fit.inliers[i]) continue;
-      const Eigen::Vector2d a(p1[i].x, p1[i].y), b(p2[i].x, p2[i].y);
-      d_bwd.push_back(static_cast<float>(back.disparity(b, a)));
-    }
-    float blo = 0, bhi = 0;
-    const std::vector<float> steps_b = rangeSteps(d_bwd, o, &blo, &bhi);
+    const bool back_scaled = o.scaled_labels && !back.epipoleAtInfinity();
     const cv::Rect roi2 = cv::boundingRect(mask2);
-    return makeEpipolarSearch(back, roi2, mask2(roi2), steps_b, false);
+    EpipolarSearch s2 = makeEpipolarSearch(back, roi2, mask2(roi2), {0.f}, back_scaled);
+    std::vector<float> d_bwd;
+    inlier_pairs([&](const Eigen::Vector2d& a, const Eigen::Vector2d& b) {
+      d_bwd.push_back(
+          static_cast<float>(back.disparity(b, a) / (back_scaled ? back.delta(b) : 1.0)));
+    });
+    float blo = 0, bhi = 0;
+    s2.steps = labelSteps(d_bwd, s2, o, &blo, &bhi);
+    return s2;
   };
   const BidirectionalSgmResult both =
       sgmWithLeftRightCheck(f1, f2, search, make_backward, o.cost, o.sgm, o.lr_tolerance_px,
@@ -253,8 +283,9 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
   text << "ok: " << (r.background_F ? "background " : "") << (r.essential_F ? "essential " : "")
        << (r.held_out_background ? "(held-out matches) " : "") << "F from " << r.fit.num_inliers
        << "/" << r.fit.num_matches << " matches, rms " << r.fit.inlier_rms_px << " px; "
-       << steps.size() << " labels [" << r.disparity_min << ", " << r.disparity_max << "] px; kept "
-       << r.lr_kept << "/" << r.sgm_valid << " after LR";
+       << search.steps.size() << (scaled ? " delta-scaled" : "") << " labels [" << r.disparity_min
+       << ", " << r.disparity_max << "] px; kept " << r.lr_kept << "/" << r.sgm_valid
+       << " after LR";
   r.status_text = text.str();
   return finish();
 }

@@ -156,6 +156,9 @@ TEST(EpipolarCostVolume, ExpansionReadsTheShrunkCopyOfImageB) {
   EXPECT_NEAR(s.expansion(5, 5, 10.f), (r + 10.0) / r, 0.02);
   EpipolarCostOptions o;
   o.aggregation_iterations = 0;
+  // The texture's true match scores only ~0.7 above a wrong one; 32 cost units per score unit
+  // (not the default 8) keep the winner-take-all choice from drowning in integer rounding.
+  o.cost_per_score = 32.f;
   const double with = shareRight(buildEpipolarCostVolume(fa, fb, s, o, {}, {{kScale, &fb_small}}),
                                  s, kScale - 1.0, sc.o);
   const double without = shareRight(buildEpipolarCostVolume(fa, fb, s, o), s, kScale - 1.0, sc.o);
@@ -176,6 +179,9 @@ TEST(EpipolarCostVolume, ContractionReadsTheShrunkCopyOfImageA) {
   const EpipolarSearch s = search(sc, 1.0, -20.f, 0.f);  // away from the scene: contraction
   EpipolarCostOptions o;
   o.aggregation_iterations = 0;
+  // The texture's true match scores only ~0.7 above a wrong one; 32 cost units per score unit
+  // (not the default 8) keep the winner-take-all choice from drowning in integer rounding.
+  o.cost_per_score = 32.f;
   const double truth = 1.0 / kScale - 1.0;
   const double with =
       shareRight(buildEpipolarCostVolume(fa, fb, s, o, {{kScale, &fa_small}}, {}), s, truth, sc.o);

@@ -64,18 +64,7 @@ struct BackgroundFlowOptions {
   Geometry geometry = Geometry::kBestOnMatches;
   int check_max_matches = 20000;  // check_matches used at most (an even subsample)
   // ---- 2./3. omega labels and SGM
-  // 8 cost units per unit of network score instead of the objects' 32 (epipolar_cost_volume.h):
-  // with the paper's P1 = 32 / P2 = 256, a one-label step then needs a factor e^4 in match
-  // probability and a jump e^32. The background's per-pixel scores are noisier than an object's
-  // (texture-less road and facades, repeated windows) and its surfaces smoother; measured on
-  // the validation scenes (sf_background_bench, 4 pairs at 1242x375, Fl-bg occ after the
-  // slanted planes: 32 units 18.49 %, 12: 17.25, 8: 16.95, 4: 16.65; sf_run --scale 0.5 on 8
-  // pairs: 32: 21.51, 16: 21.12, 8: 21.15, 4: 21.27). Census features use their own scale.
-  EpipolarCostOptions cost = [] {
-    EpipolarCostOptions c;
-    c.cost_per_score = 8.f;
-    return c;
-  }();
+  EpipolarCostOptions cost;  // 8 units per score unit: see epipolar_cost_volume.h
   SgmParams sgm = [] {
     SgmParams p;
     p.paths = 4;  // the paper: 4 directions

@@ -12,8 +12,14 @@
 // to the search's own pixels so a car's costs do not bleed into the road), turned into SGM cost
 // units per pixel: cost_k = cost_per_logit * (max_j s_j - s_k), clamped. The network is trained
 // with a softmax over its dot products, so a difference of one in score is a factor e in match
-// probability; with the default 32 units per score unit, the paper's P1 = 32 lets a one-label
-// step happen when it gains a factor e, and P2 = 256 asks a factor e^8 for a jump.
+// probability; with the default 8 units per score unit, the paper's P1 = 32 lets a one-label
+// step happen when it gains a factor e^4, and P2 = 256 asks a factor e^32 for a jump. The
+// paper does not give its cost units; 8 was chosen on the validation scenes (sf_object_bench
+// and sf_background_bench on the first 8 / 4 pairs of the training data's validation split):
+// background Fl-bg occ at 1242x375 32: 18.49 %, 12: 17.25, 8: 16.95, 4: 16.65 (sf_run --scale
+// 0.5, 8 pairs: 32: 21.51, 16: 21.12, 8: 21.15, 4: 21.27); objects (delta-scaled labels, dense
+// Fl-fg) 32: 28.65, 16: 27.62, 8: 25.34, 4: 26.01, 2: 27.05. Per-pixel scores are noisy on
+// texture-less and specular surfaces, which are smooth in depth.
 // Scores at sub-pixel positions are the bilinear interpolation of the four integer neighbours'
 // dot products (equal to the dot product with bilinearly interpolated features).
 #include <vector>
@@ -66,7 +72,7 @@ EpipolarSearch makeEpipolarSearch(const EpipolarLineField& field, const cv::Rect
 struct EpipolarCostOptions {
   int aggregation_iterations = 4;  // paper: 4
   int aggregation_window = 5;      // paper: 5x5
-  float cost_per_score = 32.f;     // SGM cost units per unit of network score (see header)
+  float cost_per_score = 8.f;      // SGM cost units per unit of network score (see header)
   int max_cost = 1023;             // clamp; the kernel needs paths * (max_cost + P2) <= 65535
   // Labels whose position leaves image B get this cost (no evidence either way: the SGM
   // smoothness decides, and the left-right check then rejects pixels that leave the view).

@@ -36,6 +36,13 @@ struct ObjectFlowOptions {
   // (sf_object_bench, 8 validation scenes: dense Fl-fg 33.5 % at 12 px, 32.4 % at 24 px, 32.2 %
   // at 32 px for 16 % more time per object).
   float disparity_margin_px = 24.f;
+  // Labels scaled by the distance to the epipole (the background's parameterisation): label
+  // value g moves pixel p by g * delta_p along its line, g = omega / (1 - omega) for the
+  // object's own vz-ratio omega, so a surface at constant depth has one label however far its
+  // pixels are from the epipole, where plain disparities change along it and cost SGM its P1 /
+  // P2 at every step. Unlike a vz-ratio, g needs no motion in depth: with the epipole at
+  // infinity (a car crossing in front of a static camera) the labels are plain disparities.
+  bool scaled_labels = true;
   double disparity_percentile = 0.05;
   int max_labels = 192;
   // Left-right check: round-trip tolerance in pixels.
