@@ -31,11 +31,12 @@ struct ObjectFlowOptions {
   SgmParams sgm;                   // P1 = 32, P2 = 256, paths
   // Disparity range: the disparity_percentile..(1 - disparity_percentile) quantiles of the
   // inlier matches' disparities, widened by disparity_margin_px on each side; at most
-  // max_labels labels (coarser steps beyond). The margin is wide because the confident matches
-  // of a big close object gather on its far, textured parts and miss its largest disparities
-  // (sf_object_bench, 8 validation scenes: dense Fl-fg 33.5 % at 12 px, 32.4 % at 24 px, 32.2 %
-  // at 32 px for 16 % more time per object).
-  float disparity_margin_px = 24.f;
+  // max_labels labels (coarser steps beyond). With delta-scaled labels (below) the margin is in
+  // pixels at the object's median delta_p. sf_object_bench, 8 validation scenes, dense Fl-fg:
+  // with plain disparities 12 px 33.5 %, 24 px 32.4 %, 32 px 32.2 % (the confident matches of a
+  // big close object miss its largest disparities); with the scaled labels and 8 cost units per
+  // score unit 6 px 26.21 %, 12 px 25.36 %, 24 px 25.34 % at 30 % more time per object.
+  float disparity_margin_px = 12.f;
   // Labels scaled by the distance to the epipole (the background's parameterisation): label
   // value g moves pixel p by g * delta_p along its line, g = omega / (1 - omega) for the
   // object's own vz-ratio omega, so a surface at constant depth has one label however far its
