@@ -384,8 +384,19 @@ class PlaneModel {
 
 // SLIC on the whole Lab image (renumber() then restricts it to the region).
 cv::Mat initialSuperpixels(const cv::Mat& lab, const SlantedPlaneOptions& o) {
-  cv::Ptr<cv::ximgproc::SuperpixelSLIC> slic = cv::ximgproc::createSuperpixelSLIC(
-      lab, cv::ximgproc::SLIC, std::max(4, o.superpixel_size), o.slic_ruler);
+  const int size = std::max(4, o.superpixel_size);
+  if (std::min(lab.cols, lab.rows) < 2 * size) {
+    // OpenCV 4.6's SLIC crashes on images not much larger than one region (a small object's
+    // box): a grid of size x size blocks instead.
+    cv::Mat labels(lab.size(), CV_32S);
+    const int per_row = (lab.cols + size - 1) / size;
+    for (int y = 0; y < lab.rows; ++y) {
+      for (int x = 0; x < lab.cols; ++x) labels.at<int>(y, x) = (y / size) * per_row + x / size;
+    }
+    return labels;
+  }
+  cv::Ptr<cv::ximgproc::SuperpixelSLIC> slic =
+      cv::ximgproc::createSuperpixelSLIC(lab, cv::ximgproc::SLIC, size, o.slic_ruler);
   slic->iterate(std::max(1, o.slic_iterations));
   slic->enforceLabelConnectivity(25);
   cv::Mat labels;
@@ -456,6 +467,42 @@ SlantedPlaneResult fitSlantedPlanes(const cv::Mat& image, const cv::Mat& omega,
   out.stats.hinge = hin;
   out.stats.occlusion = occ;
   out.stats.superpixels = sps;
+  return out;
+}
+
+FlowField slantedPlaneFlow(const cv::Mat& image1, const EpipolarSearch& search, const cv::Mat& kept,
+                           double depth_sign, const SlantedPlaneOptions& options) {
+  const cv::Rect& roi = search.roi;
+  if (search.scale.empty() || kept.size() != roi.size() || kept.type() != CV_32F ||
+      (roi & cv::Rect(0, 0, image1.cols, image1.rows)) != roi) {
+    throw Error(
+        "slantedPlaneFlow: needs a delta-scaled search inside the image and roi-sized labels");
+  }
+  cv::Mat omega(roi.size(), CV_32F, cv::Scalar(std::nanf("")));
+  for (int y = 0; y < roi.height; ++y) {
+    for (int x = 0; x < roi.width; ++x) {
+      const float l = kept.at<float>(y, x);
+      if (!(l >= 0) || !search.mask.at<uchar>(y, x)) continue;
+      const float g = search.disparity(x, y, l) / search.scale.at<float>(y, x);
+      if (g > -1.f) omega.at<float>(y, x) = g / (1.f + g);
+    }
+  }
+  const SlantedPlaneResult planes = fitSlantedPlanes(image1(roi), omega, cv::Mat(), search.scale,
+                                                     search.mask, depth_sign, options);
+  FlowField out(cv::Mat(image1.size(), CV_32FC2, cv::Scalar(0, 0)),
+                cv::Mat::zeros(image1.size(), CV_8U));
+  for (int y = 0; y < roi.height; ++y) {
+    for (int x = 0; x < roi.width; ++x) {
+      const float w = planes.omega.at<float>(y, x);
+      if (!search.mask.at<uchar>(y, x) || !(w < 1.f) || !(w > -1e6f)) continue;
+      const float d = search.scale.at<float>(y, x) * w / (1.f - w);
+      const cv::Vec2f q = search.origin.at<cv::Vec2f>(y, x),
+                      dir = search.direction.at<cv::Vec2f>(y, x);
+      out.flow.at<cv::Vec2f>(y + roi.y, x + roi.x) =
+          cv::Vec2f(q[0] + d * dir[0] - (x + roi.x), q[1] + d * dir[1] - (y + roi.y));
+      out.valid.at<uchar>(y + roi.y, x + roi.x) = 255;
+    }
+  }
   return out;
 }
 

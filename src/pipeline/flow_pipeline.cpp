@@ -20,6 +20,8 @@
 namespace semantic_flow {
 
 namespace {
+// Objects with fewer pixels left after the left-right check get the EpicFlow fill, not planes.
+constexpr int kMinPlanePixels = 50;
 
 using Clock = std::chrono::steady_clock;
 double since(Clock::time_point t0) {
@@ -447,8 +449,19 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
     rep.seconds = r.seconds;
     fillEpipole(rep.F, rep);
     out.objects.push_back(rep);
-    // The paper: EpicFlow fills the object's holes.
-    interpolateInside(a.image, masks[i], r.flow, options_.interpolation.epic, flow, source);
+    if (options_.object_planes && !r.kept_labels.empty() && r.lr_kept >= kMinPlanePixels) {
+      // The slanted planes cover the object; what they leave is filled below.
+      const FlowField dense = slantedPlaneFlow(a.image, r.search, r.kept_labels, r.depth_sign,
+                                               options_.background.planes);
+      const cv::Mat covered = dense.valid & masks[i];
+      const cv::Mat filled = covered & ~own;
+      dense.flow.copyTo(flow.flow, covered);
+      filled.copyTo(flow.valid, filled);
+      source.setTo(static_cast<uchar>(FlowSource::kInterpolated), filled);
+    } else {
+      // The paper: EpicFlow fills the object's holes.
+      interpolateInside(a.image, masks[i], r.flow, options_.interpolation.epic, flow, source);
+    }
   }
   out.seconds.objects = since(t0);
 

@@ -112,6 +112,10 @@ void addPipelineArguments(CliArgs& args) {
       .option("object-min-threshold", "PX",
               "objects' RANSAC threshold at least this many input-image pixels (0 = off)", false,
               std::to_string(d.object_min_threshold_input_px))
+      .option("object-fill", "planes|epic",
+              "objects' dense flow: the slanted planes over their SGM vz-ratios, or the EpicFlow "
+              "fill of their holes (the paper)",
+              false, d.object_planes ? "planes" : "epic")
       .option("disparity-margin", "PX",
               "objects' disparity range: the inlier matches' quantiles widened by this many "
               "processing-image pixels on each side",
@@ -172,6 +176,7 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   o.background.planes.superpixel_size = args.getInt("superpixel-size");
   o.background.extrapolation_samples = args.getInt("extrapolation-samples");
   o.object_scales = parseScales(args.get("object-scales"));
+  o.object_planes = twoWayChoice(args, "object-fill", "planes", "epic");
   o.object.disparity_margin_px = static_cast<float>(args.getDouble("disparity-margin"));
   o.object.disparity_percentile = args.getDouble("disparity-percentile");
   if (!(o.object.disparity_margin_px >= 0) || !(o.object.disparity_percentile >= 0) ||

@@ -234,12 +234,14 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
   };
   const bool scaled = o.scaled_labels && !field.epipoleAtInfinity();
   EpipolarSearch search = makeEpipolarSearch(field, roi, mask(roi), {0.f}, scaled);
+  float median_g = 0;  // the inliers' median label value: its sign says expansion / contraction
   {
     std::vector<float> d_fwd;
     inlier_pairs([&](const Eigen::Vector2d& a, const Eigen::Vector2d& b) {
       d_fwd.push_back(static_cast<float>(field.disparity(a, b) / (scaled ? field.delta(a) : 1.0)));
     });
     search.steps = labelSteps(d_fwd, search, o, &r.disparity_min, &r.disparity_max);
+    median_g = percentile(d_fwd, 0.5);
   }
   // Backward: image 2 -> image 1 over where the object landed, with the reverse geometry.
   auto make_backward = [&](const cv::Mat& mask2) {
@@ -277,6 +279,11 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
       r.flow.flow.at<cv::Vec2f>(gy, gx) = cv::Vec2f(q.x - gx, q.y - gy);
       r.flow.valid.at<uchar>(gy, gx) = 255;
     }
+  }
+  if (scaled) {
+    r.search = search;
+    r.kept_labels = kept.clone();
+    r.depth_sign = median_g >= 0 ? 1.0 : -1.0;
   }
   r.status = ObjectFlowStatus::kOk;
   std::ostringstream text;

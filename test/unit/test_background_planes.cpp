@@ -6,6 +6,8 @@
 
 #include "semantic_flow/background/slanted_planes.h"
 #include "semantic_flow/error.h"
+#include "semantic_flow/geometry/epipolar.h"
+#include "semantic_flow/geometry/rigid_motion.h"
 
 namespace sf = semantic_flow;
 
@@ -114,4 +116,82 @@ TEST(SlantedPlanes, RejectsMismatchedInputs) {
   EXPECT_THROW(
       sf::fitSlantedPlanes(im, w, cv::Mat(), cv::Mat(10, 10, CV_32F), cv::Mat(20, 20, CV_8U), 1.0),
       sf::Error);
+}
+
+namespace {
+
+// A rigid planar face seen under forward motion (epipole at the image centre): its vz-ratio is
+// affine in the image, so the planes must reproduce the surviving labels and fill the holes.
+struct PlanarFaceSearch {
+  cv::Size size{160, 100};
+  sf::EpipolarSearch search;
+  double g0 = 0.05, gx = 0.0004, gy = 0.0002;  // omega(x, y) of the face, roi coordinates
+  float step = 0.002f;
+  explicit PlanarFaceSearch(cv::Rect roi) {
+    Eigen::Matrix3d K;
+    K << 120, 0, 79.5, 0, 120, 49.5, 0, 0, 1;
+    const Eigen::Matrix3d F = sf::fundamentalFromMotion(
+        K, sf::RigidMotion(Eigen::Matrix3d::Identity(), Eigen::Vector3d(0, 0, -1)));
+    const cv::Mat region = cv::Mat::zeros(size, CV_8U);
+    const sf::EpipolarLineField field(F, size, K, region);
+    std::vector<float> steps;
+    for (int k = 0; k < 120; ++k) steps.push_back(step * k);
+    search = sf::makeEpipolarSearch(field, roi, cv::Mat(roi.size(), CV_8U, cv::Scalar(255)), steps,
+                                    true);
+  }
+  double omega(int x, int y) const { return g0 + gx * x + gy * y; }
+  float label(int x, int y) const {
+    const double w = omega(x, y);
+    return static_cast<float>(w / (1 - w) / step);
+  }
+  cv::Vec2f flow(int x, int y) const {
+    const cv::Point2f q = search.position(x, y, label(x, y));
+    return cv::Vec2f(q.x - (x + search.roi.x), q.y - (y + search.roi.y));
+  }
+};
+
+}  // namespace
+
+TEST(SlantedPlanes, AnObjectsSearchGetsItsHolesFilledOnItsLines) {
+  const PlanarFaceSearch s(cv::Rect(90, 40, 60, 50));
+  const cv::Rect roi = s.search.roi;
+  cv::Mat kept(roi.size(), CV_32F);
+  std::mt19937 rng(3);
+  std::uniform_real_distribution<float> u(0, 1);
+  for (int y = 0; y < roi.height; ++y) {
+    for (int x = 0; x < roi.width; ++x) {
+      kept.at<float>(y, x) = s.label(x, y);
+      if (u(rng) < 0.05f) kept.at<float>(y, x) = u(rng) * 119;  // gross outliers
+    }
+  }
+  kept(cv::Rect(20, 15, 18, 16)).setTo(-1);  // a hole the left-right check left
+  const cv::Mat image(s.size, CV_8UC3, cv::Scalar(90, 120, 150));
+  const sf::FlowField out = sf::slantedPlaneFlow(image, s.search, kept, 1.0);
+  ASSERT_EQ(out.flow.size(), s.size);
+  int bad = 0, hole_bad = 0, n = 0;
+  for (int y = 0; y < roi.height; ++y) {
+    for (int x = 0; x < roi.width; ++x) {
+      ASSERT_TRUE(out.valid.at<uchar>(y + roi.y, x + roi.x)) << x << "," << y;
+      const double e = cv::norm(out.flow.at<cv::Vec2f>(y + roi.y, x + roi.x) - s.flow(x, y));
+      bad += e > 1.0;
+      if (kept.at<float>(y, x) < 0) hole_bad += e > 1.0;
+      ++n;
+    }
+  }
+  EXPECT_LT(100.0 * bad / n, 2.0);  // the outliers are smoothed away
+  EXPECT_EQ(hole_bad, 0);
+  EXPECT_EQ(cv::countNonZero(out.valid), roi.area());  // nothing outside the search's mask
+}
+
+TEST(SlantedPlanes, ASearchSmallerThanASuperpixelStillGetsPlanes) {
+  // OpenCV's SLIC crashes on an image not much larger than one region: a grid stands in.
+  const PlanarFaceSearch s(cv::Rect(100, 50, 12, 9));
+  cv::Mat kept(s.search.roi.size(), CV_32F);
+  for (int y = 0; y < kept.rows; ++y)
+    for (int x = 0; x < kept.cols; ++x) kept.at<float>(y, x) = s.label(x, y);
+  const cv::Mat image(s.size, CV_8UC1, cv::Scalar(100));
+  const sf::FlowField out = sf::slantedPlaneFlow(image, s.search, kept, 1.0);
+  EXPECT_EQ(cv::countNonZero(out.valid), s.search.roi.area());
+  EXPECT_LT(cv::norm(out.flow.at<cv::Vec2f>(54, 105) - s.flow(5, 4)), 0.5);
+  EXPECT_THROW(sf::slantedPlaneFlow(image, s.search, cv::Mat(3, 3, CV_32F), 1.0), sf::Error);
 }

@@ -34,6 +34,9 @@
 #include <Eigen/Core>
 #include <opencv2/core.hpp>
 
+#include "semantic_flow/flow_field.h"
+#include "semantic_flow/sgm/epipolar_cost_volume.h"
+
 namespace semantic_flow {
 
 struct SlantedPlaneOptions {
@@ -93,5 +96,15 @@ SlantedPlaneResult fitSlantedPlanes(const cv::Mat& image, const cv::Mat& omega,
                                     const cv::Mat& region, double depth_sign,
                                     const SlantedPlaneOptions& options = {},
                                     const cv::Mat& initial_labels = cv::Mat());
+
+// The same stage on one rigid object's delta-scaled epipolar search (sgm/object_flow.h keeps it):
+// the labels that survived the left-right check (`kept`: the search roi's size, CV_32F, < 0 =
+// none) become vz-ratios omega = g / (1 + g) for label value g (a rigid object's omega, like the
+// static scene's, is affine on each planar face), the planes cover the search's mask, and their
+// omega maps back to flow: p -> origin + delta g direction. Returns image-sized flow (`size`),
+// valid where the planes gave a finite omega < 1. image1: frame 1 (the features' size). Throws
+// Error when the search has no per-pixel scale or sizes disagree.
+FlowField slantedPlaneFlow(const cv::Mat& image1, const EpipolarSearch& search, const cv::Mat& kept,
+                           double depth_sign, const SlantedPlaneOptions& options = {});
 
 }  // namespace semantic_flow

@@ -55,6 +55,10 @@ struct PipelineOptions {
   // of both frames are also computed on copies shrunk by these factors when the pair has
   // instances. Empty = the plain costs.
   std::vector<double> object_scales = {1.15, 1.32, 1.52};
+  // Objects whose labels are delta-scaled (sgm/object_flow.h) go through the background's
+  // slanted-plane stage over their mask (slantedPlaneFlow, with background.planes' options)
+  // instead of the EpicFlow fill of their holes: a rigid object is piecewise planar too.
+  bool object_planes = true;
   // The objects' RANSAC inlier threshold (object.fundamental, in processing pixels) is raised to
   // at least this many pixels of the input images: measured with sf_object_bench, 2 input px is
   // best at both half resolution (1 px there; 2 px there was worse) and full resolution (2 px

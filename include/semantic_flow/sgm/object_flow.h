@@ -94,6 +94,13 @@ struct ObjectFlowResult {
   int lr_kept = 0;            // pixels surviving the left-right check
   float disparity_min = 0, disparity_max = 0;
   FlowField flow;  // image size; valid on the object's surviving pixels
+  // The forward search and its labels that survived the left-right check (roi-sized CV_32F, < 0
+  // = none), kept when the labels are delta-scaled (search.scale non-empty) for the slanted
+  // planes (background/slanted_planes.h: slantedPlaneFlow); depth_sign: +1 when the inliers'
+  // median label expands (the object approaches), -1 otherwise.
+  EpipolarSearch search;
+  cv::Mat kept_labels;
+  double depth_sign = 1.0;
   double seconds = 0;
 };
 
