@@ -492,6 +492,14 @@ void FlowNodelet::configCb(SemanticFlowConfig& c, uint32_t) {
     sgm->p1 = c.sgm_p1;
     sgm->p2 = c.sgm_p2;
   }
+  o.object.cost.cost_per_score = static_cast<float>(c.cost_units_per_score);
+  o.background.cost.cost_per_score = static_cast<float>(c.cost_units_per_score);
+  if (c.object_fill != "planes" && c.object_fill != "epic") {
+    ROS_WARN("semantic_flow: object_fill must be planes or epic (got '%s'); using planes",
+             c.object_fill.c_str());
+    c.object_fill = "planes";
+  }
+  o.object_planes = c.object_fill == "planes";
   o.object.fundamental.inlier_threshold_px = c.ransac_threshold_px;
   o.background.fundamental.inlier_threshold_px = c.ransac_threshold_px;
   o.mask_erosion_px = c.mask_erosion_px;
