@@ -483,8 +483,8 @@ FlowField slantedPlaneFlow(const cv::Mat& image1, const EpipolarSearch& search, 
     for (int x = 0; x < roi.width; ++x) {
       const float l = kept.at<float>(y, x);
       if (!(l >= 0) || !search.mask.at<uchar>(y, x)) continue;
-      const float g = search.disparity(x, y, l) / search.scale.at<float>(y, x);
-      if (g > -1.f) omega.at<float>(y, x) = g / (1.f + g);
+      const double w = omegaFromDisparity(search.scale.at<float>(y, x), search.disparity(x, y, l));
+      if (std::isfinite(w)) omega.at<float>(y, x) = static_cast<float>(w);
     }
   }
   const SlantedPlaneResult planes = fitSlantedPlanes(image1(roi), omega, cv::Mat(), search.scale,
@@ -494,8 +494,8 @@ FlowField slantedPlaneFlow(const cv::Mat& image1, const EpipolarSearch& search, 
   for (int y = 0; y < roi.height; ++y) {
     for (int x = 0; x < roi.width; ++x) {
       const float w = planes.omega.at<float>(y, x);
-      if (!search.mask.at<uchar>(y, x) || !(w < 1.f) || !(w > -1e6f)) continue;
-      const float d = search.scale.at<float>(y, x) * w / (1.f - w);
+      if (!search.mask.at<uchar>(y, x) || !std::isfinite(w) || w >= 1.f) continue;
+      const float d = static_cast<float>(disparityFromOmega(search.scale.at<float>(y, x), w));
       const cv::Vec2f q = search.origin.at<cv::Vec2f>(y, x),
                       dir = search.direction.at<cv::Vec2f>(y, x);
       out.flow.at<cv::Vec2f>(y + roi.y, x + roi.x) =
