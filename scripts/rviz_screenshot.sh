@@ -109,7 +109,9 @@ before="${out%.png}_before.png"
 # One run of the demo with both screenshots. 0: taken; 1: failed; 3: rviz crashed before the
 # second one. rviz 1.14 under Xvfb and software GL died at start-up in 4 of ~15 runs (a segfault,
 # heap corruption as the first frame came in), before the drive waited a moment after rviz
-# subscribed (~viewer_settle); none in 6 runs since. One retry stays as a backstop.
+# subscribed (~viewer_settle); none in 6 runs since, then twice in a row in one clean-clone CI
+# (2026-12-15: "free(): invalid next size" and a segfault inside rviz, nothing of ours on the
+# stack). Two retries stay as a backstop; the screenshots' checks below are unchanged.
 shoot() {
   # linger keeps rviz up after the drive's summary, for the second screenshot.
   roslaunch -p "$port" semantic_flow demo.launch rviz:=true descriptor:=census \
@@ -142,7 +144,7 @@ shoot() {
 }
 
 status=0
-for attempt in 1 2; do
+for attempt in 1 2 3; do
   status=0
   shoot || status=$?
   stop_launch
