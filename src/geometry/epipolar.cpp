@@ -35,10 +35,6 @@ Eigen::Matrix3d fundamentalFromMotion(const Eigen::Matrix3d& K, const Eigen::Mat
 
 namespace {
 
-bool isZero(const Eigen::Matrix3d& F) {
-  return F.cwiseAbs().maxCoeff() == 0.0;
-}
-
 // Distance of the homogeneous point x from the line l (both in the same image).
 double pointLineDistance(const Eigen::Vector3d& l, const Eigen::Vector3d& x) {
   const double n = std::hypot(l.x(), l.y());
@@ -50,13 +46,13 @@ double pointLineDistance(const Eigen::Vector3d& l, const Eigen::Vector3d& x) {
 
 double epipolarDistance(const Eigen::Matrix3d& F, const Eigen::Vector2d& p1,
                         const Eigen::Vector2d& p2) {
-  if (isZero(F)) return 0.0;
+  if (isZeroFundamental(F)) return 0.0;
   return pointLineDistance(F * p1.homogeneous(), p2.homogeneous());
 }
 
 double sampsonDistance(const Eigen::Matrix3d& F, const Eigen::Vector2d& p1,
                        const Eigen::Vector2d& p2) {
-  if (isZero(F)) return 0.0;
+  if (isZeroFundamental(F)) return 0.0;
   const Eigen::Vector3d x1 = p1.homogeneous();
   const Eigen::Vector3d x2 = p2.homogeneous();
   const Eigen::Vector3d l2 = F * x1;
@@ -67,7 +63,8 @@ double sampsonDistance(const Eigen::Matrix3d& F, const Eigen::Vector2d& p1,
 }
 
 Epipoles epipoles(const Eigen::Matrix3d& F) {
-  if (isZero(F)) throw Error("epipoles: F is zero (no translation), the epipoles are undefined");
+  if (isZeroFundamental(F))
+    throw Error("epipoles: F is zero (no translation), the epipoles are undefined");
   const Eigen::JacobiSVD<Eigen::Matrix3d> svd(F, Eigen::ComputeFullU | Eigen::ComputeFullV);
   Epipoles e;
   e.e1 = svd.matrixV().col(2);

@@ -33,6 +33,11 @@ inline Eigen::Matrix3d fundamentalFromMotion(const Eigen::Matrix3d& K, const Rig
   return fundamentalFromMotion(K, m.R, m.t);
 }
 
+// Every coefficient exactly 0: "no F" (the distances below are 0 for it, epipoles() throws).
+inline bool isZeroFundamental(const Eigen::Matrix3d& F) {
+  return F.cwiseAbs().maxCoeff() == 0.0;
+}
+
 // Distance in pixels of p2 (image 2) from the epipolar line F * p1: |x2^T F x1| / |(F x1)_12|.
 // Returns 0 for a zero F (no constraint) and +inf when F*x1 is not a line (p1 is the epipole of
 // a non-zero F, where every p2 is consistent; it is reported as inf so callers notice it).
@@ -45,7 +50,7 @@ double epipolarDistance(const Eigen::Matrix3d& F, const Eigen::Vector2d& p1,
 // coefficients of a unit-norm F on pixel coordinates are far from overflow).
 inline double symmetricEpipolarDistance(const Eigen::Matrix3d& F, const Eigen::Vector2d& p1,
                                         const Eigen::Vector2d& p2) {
-  if (F.cwiseAbs().maxCoeff() == 0.0) return 0.0;
+  if (isZeroFundamental(F)) return 0.0;
   const auto distance = [](double residual, double a, double b) {
     const double n2 = a * a + b * b;
     return n2 > 1e-300 ? residual / std::sqrt(n2) : std::numeric_limits<double>::infinity();
