@@ -27,7 +27,7 @@ PKGS=(
   # network: libtorch (C++) and tcmalloc (see ../shared/notes/cpu-budget.md)
   libtorch-dev libtcmalloc-minimal4
   # rviz screenshots under Xvfb
-  xvfb xauth imagemagick
+  xvfb xauth x11-utils imagemagick
   # real photographs for synthetic textures (optional input of sf_scenes)
   gnome-backgrounds
 )

@@ -41,7 +41,7 @@ out="$(realpath -m "$out")"
 # ImageMagick's own binaries (a /usr/local/bin/convert may be something else).
 convert=/usr/bin/convert
 compare=/usr/bin/compare
-for tool in xvfb-run rviz roslaunch import "$convert" "$compare"; do
+for tool in xvfb-run xwininfo rviz roslaunch import "$convert" "$compare"; do
   if ! command -v "$tool" >/dev/null; then
     echo "rviz_screenshot: SKIP: '$tool' not found (scripts/install_deps.sh installs it)"
     exit 77
@@ -104,14 +104,20 @@ wait_for_line() {
   done
 }
 rviz_died() { grep -q '\[rviz-[0-9]*\] process has died' "$log"; }
+# rviz's main window is titled after its config; the splash screen is not.
+main_window_shown() {
+  xwininfo -root -tree 2>/dev/null | grep -q '"semantic_flow.rviz - RViz": .* 1024x768+0+0'
+}
+region() { "$convert" "$1" -crop "$2" +repage -format "$3" info:; }
+flow_panel="430x90+0+203"
 
 before="${out%.png}_before.png"
 # One run of the demo with both screenshots. 0: taken; 1: failed; 3: rviz crashed before the
-# second one. rviz 1.14 under Xvfb and software GL died at start-up in 4 of ~15 runs (a segfault,
+# second one; 4: rviz had not drawn its main window when the first flow came. rviz 1.14 under Xvfb and software GL died at start-up in 4 of ~15 runs (a segfault,
 # heap corruption as the first frame came in), before the drive waited a moment after rviz
 # subscribed (~viewer_settle); none in 6 runs since, then twice in a row in one clean-clone CI
 # (2026-12-15: "free(): invalid next size" and a segfault inside rviz, nothing of ours on the
-# stack). Two retries stay as a backstop; the screenshots' checks below are unchanged.
+# stack). Three retries stay as a backstop; the screenshots' checks below are unchanged.
 shoot() {
   # linger keeps rviz up after the drive's summary, for the second screenshot.
   roslaunch -p "$port" semantic_flow demo.launch rviz:=true descriptor:=census \
@@ -120,20 +126,28 @@ shoot() {
   # The drive prints its table header once the nodelet and rviz have subscribed, right before
   # its first frame: nothing has flowed yet.
   if ! wait_for_line " frame   Fl-bg" 120; then rviz_died && return 3; return 1; fi
-  # rviz may not have drawn its window yet: shoot again until it has (> 500 colours), as long
-  # as no flow has arrived (a line of the drive's table).
-  local have_before=0
-  for _ in $(seq 40); do
+  # rviz may not have drawn its main window yet: shoot again until it has, as long as no flow
+  # has arrived (a line of the drive's table). Its splash screen has as many colours as an
+  # empty main window (~1200), so "drawn" means: the main window is mapped and the flow
+  # panel shows its "No Image" placeholder (not uniform).
+  local drawn=0
+  for _ in $(seq 60); do
     import -window root "$work/shot.png"
     if grep -Eq '^ *[0-9]+ ' "$log"; then break; fi
-    cp "$work/shot.png" "$before"
-    have_before=1
-    [ "$("$convert" "$before" -format '%k' info:)" -gt 500 ] && break
+    if main_window_shown && [ "$(awk -v s="$(region "$work/shot.png" "$flow_panel" \
+      '%[fx:standard_deviation]')" 'BEGIN { print (s > 0.03) }')" -eq 1 ]; then
+      cp "$work/shot.png" "$before"
+      drawn=1
+      break
+    fi
     sleep 0.5
   done
-  if [ "$have_before" -eq 0 ]; then
-    echo "rviz_screenshot: the first flow came before any screenshot could be taken" >&2
-    return 1
+  if [ "$drawn" -eq 0 ]; then
+    # Seen once in a clean-clone CI (2026-12-15): rviz stayed on its splash screen through
+    # the whole drive, our messages never drawn. That is rviz starting up, not our output.
+    echo "rviz_screenshot: rviz had not drawn its main window when the first flow came" >&2
+    rviz_died && return 3
+    return 4
   fi
   if ! wait_for_line "^summary:" 180; then rviz_died && return 3; return 1; fi
   sleep 3  # rviz draws the last messages (10 fps)
@@ -144,10 +158,14 @@ shoot() {
 }
 
 status=0
-for attempt in 1 2 3; do
+for attempt in 1 2 3 4; do
   status=0
   shoot || status=$?
   stop_launch
+  if [ "$status" -eq 4 ]; then
+    echo "rviz_screenshot: rviz was still starting when the flow came (attempt $attempt)"
+    continue
+  fi
   [ "$status" -eq 3 ] || break
   echo "rviz_screenshot: rviz crashed (attempt $attempt):"
   grep -B2 '\[rviz-[0-9]*\] process has died' "$log" | head -5
@@ -164,11 +182,10 @@ check() {  # check NAME VALUE OP LIMIT
     fail=1
   fi
 }
-region() { "$convert" "$1" -crop "$2" +repage -format "$3" info:; }
 echo "rviz_screenshot: $out"
 # name:geometry of each image panel of rviz/semantic_flow.rviz at 1024x768.
 for panel in "input image:430x90+0+85" "flow colour:430x90+0+203" "confidence:430x90+0+322" \
-  "instances and epipoles:430x90+0+440"; do
+  "instances and epipoles:430x90+0+440"; do  # flow colour = $flow_panel
   name="${panel%%:*}"
   geom="${panel#*:}"
   check "$name panel: standard deviation" "$(region "$out" "$geom" '%[fx:standard_deviation]')" '>' 0.03
