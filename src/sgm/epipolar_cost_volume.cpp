@@ -106,6 +106,19 @@ inline void prefetchInt8(const detail::QuantizedMap& qb, float x, float y, int w
   }
 }
 
+// search.position(x, y, k) of every integer label k, without its per-label clamping and map
+// lookups (the same arithmetic: an integer label is its own step).
+void labelPositions(const EpipolarSearch& search, int x, int y, cv::Point2f* pos) {
+  const cv::Vec2f q = search.origin.at<cv::Vec2f>(y, x), dir = search.direction.at<cv::Vec2f>(y, x);
+  const float s = search.scale.empty() ? 1.f : search.scale.at<float>(y, x);
+  const int n = search.labels();
+  const float* steps = search.steps.data();
+  for (int k = 0; k < n; ++k) {
+    const float d = s * steps[k];
+    pos[k] = cv::Point2f(q[0] + d * dir[0], q[1] + d * dir[1]);
+  }
+}
+
 // The part of image B (w x h) that the labels of `search` can reach: a pixel's positions lie on
 // a straight segment between its smallest and its largest step, so the box of those ends over
 // all pixels (plus the bilinear neighbours) covers every label.
@@ -182,37 +195,31 @@ struct Pyramid {
 struct LevelChoice {
   int a = -1, b = -1;
 };
-LevelChoice chooseLevels(const EpipolarSearch& search, const Pyramid& pa, const Pyramid& pb, int x,
-                         int y, int k) {
+LevelChoice chooseLevels(const Pyramid& pa, const Pyramid& pb, float expansion) {
   if (pa.levels.empty() && pb.levels.empty()) return {};
-  const float log_e = std::log(std::max(search.expansion(x, y, static_cast<float>(k)), 1e-3f));
+  const float log_e = std::log(std::max(expansion, 1e-3f));
   LevelChoice c;
   if (log_e > 0) c.b = pb.nearest(log_e);
   if (log_e < 0) c.a = pa.nearest(-log_e);
   return c;
 }
 
-// The paper's cost aggregation on one label slice: `iterations` times the mean over a
-// window x window neighbourhood of the pixels that have a score (inside the search's mask and
-// in view). Pixels without a score keep NaN.
-void aggregateSlice(cv::Mat& slice, const cv::Mat& mask, int iterations, int window) {
-  if (iterations <= 0 || window <= 1) return;
-  cv::Mat valid = (slice == slice) & mask;  // NaN != NaN
-  cv::Mat validf;
-  valid.convertTo(validf, CV_32F, 1.0 / 255.0);
-  cv::Mat values = slice.clone();
-  values.setTo(0.f, ~valid);
-  cv::Mat count;
-  cv::boxFilter(validf, count, CV_32F, cv::Size(window, window), cv::Point(-1, -1), false,
-                cv::BORDER_CONSTANT);
-  for (int it = 0; it < iterations; ++it) {
-    cv::Mat sum;
-    cv::boxFilter(values, sum, CV_32F, cv::Size(window, window), cv::Point(-1, -1), false,
-                  cv::BORDER_CONSTANT);
-    values = sum / cv::max(count, 1e-6f);
-    values.setTo(0.f, ~valid);
+// search.expansion(x, y, k) of every integer label k from its position `pos[k]` (the same
+// arithmetic, the pixel's distance to the epipole computed once).
+void labelExpansions(const EpipolarSearch& search, int x, int y, const cv::Point2f* pos,
+                     float* expansion) {
+  const int n = search.labels();
+  const cv::Vec2f q = search.origin.at<cv::Vec2f>(y, x);
+  const float fx = q[0] - search.epipole.x, fy = q[1] - search.epipole.y;
+  const float from = std::sqrt(fx * fx + fy * fy);
+  if (!search.has_epipole || !(from > 1e-3f)) {
+    std::fill(expansion, expansion + n, 1.f);
+    return;
   }
-  values.copyTo(slice, valid);
+  for (int k = 0; k < n; ++k) {
+    const float tx = pos[k].x - search.epipole.x, ty = pos[k].y - search.epipole.y;
+    expansion[k] = std::sqrt(tx * tx + ty * ty) / from;
+  }
 }
 
 // fp32 scores of every label into `slices` (NaN where a label leaves image B), with the
@@ -225,16 +232,20 @@ void scoreFloat(const FeatureMap& fa, const FeatureMap& fb, const EpipolarSearch
     // Per pixel: image A's feature at each of its levels, sampled when first needed.
     std::vector<float> a_level(pa.levels.size() * fa.dim);
     std::vector<int8_t> a_state(pa.levels.size());  // 0 unknown, 1 sampled, -1 outside
+    std::vector<cv::Point2f> positions(n);
+    std::vector<float> expansions(n);
     for (int y = r.start; y < r.end; ++y) {
       const uchar* m = search.mask.ptr<uchar>(y);
       for (int x = 0; x < roi.width; ++x) {
         if (!m[x]) continue;
         const float* f = fa.at(x + roi.x, y + roi.y);
         std::fill(a_state.begin(), a_state.end(), 0);
+        labelPositions(search, x, y, positions.data());
+        labelExpansions(search, x, y, positions.data(), expansions.data());
         for (int k = 0; k < n; ++k) {
-          const cv::Point2f pos = search.position(x, y, static_cast<float>(k));
+          const cv::Point2f pos = positions[k];
           float score = std::nanf("");
-          const LevelChoice c = chooseLevels(search, pa, pb, x, y, k);
+          const LevelChoice c = chooseLevels(pa, pb, expansions[k]);
           const int lb = c.b, la = c.a;
           if (lb >= 0) {
             const cv::Point2f q = pb.toLevel(lb, pos);
@@ -322,13 +333,14 @@ void scoreInt8(const FeatureMap& fa, const FeatureMap& fb, const EpipolarSearch&
     std::vector<QueryInt8> a_query(pa.levels.size());
     std::vector<int8_t> a_state(pa.levels.size());  // 0 unknown, 1 sampled, -1 outside
     std::vector<cv::Point2f> pos(n);
+    std::vector<float> expansions(n);
     for (int y = r.start; y < r.end; ++y) {
       const uchar* m = search.mask.ptr<uchar>(y);
       for (int x = 0; x < roi.width; ++x) {
         const int xa = x + roi.x, ya = y + roi.y;
         if (!m[x] || !qa.valid(xa, ya)) continue;  // NaN scores, as in fp32
         const QueryInt8 a{qa.at(xa, ya), qa.offsetSum(xa, ya), qa.scale};
-        for (int k = 0; k < n; ++k) pos[k] = search.position(x, y, static_cast<float>(k));
+        labelPositions(search, x, y, pos.data());
         if (!adaptive) {
           constexpr int kAhead = 6;  // labels: ~memory latency / time per label
           for (int k = 0; k < std::min(kAhead, n); ++k)
@@ -342,9 +354,10 @@ void scoreInt8(const FeatureMap& fa, const FeatureMap& fb, const EpipolarSearch&
           continue;
         }
         std::fill(a_state.begin(), a_state.end(), 0);
+        labelExpansions(search, x, y, pos.data(), expansions.data());
         for (int k = 0; k < n; ++k) {
           float score = std::nanf("");
-          const LevelChoice c = chooseLevels(search, pa, pb, x, y, k);
+          const LevelChoice c = chooseLevels(pa, pb, expansions[k]);
           const int lb = c.b, la = c.a;
           if (lb >= 0) {
             const cv::Point2f q = pb.toLevel(lb, pos[k]);
@@ -443,6 +456,85 @@ EpipolarSearch makeEpipolarSearch(const EpipolarLineField& field, const cv::Rect
   return s;
 }
 
+namespace {
+
+// Box sums of a zero-padded plane: `padded` is (rows + 2 * pad) x (cols + 2 * pad) with zeros
+// around the data, `row_sums` a scratch plane of the same size; out(y, x) = the sum of the
+// window whose anchor is (left, left) (cv::boxFilter's centre), cols x rows.
+void paddedBoxSum(const cv::Mat& padded, int window, int pad, cv::Mat& row_sums, cv::Mat& out) {
+  const int rows = padded.rows - 2 * pad, cols = padded.cols - 2 * pad;
+  const int left = window / 2;  // taps x - left .. x - left + window - 1
+  // Horizontal: every padded row (the pad rows are zero and stay zero).
+  for (int y = 0; y < padded.rows; ++y) {
+    const float* in = padded.ptr<float>(y) + pad - left;
+    float* h = row_sums.ptr<float>(y);
+    for (int x = 0; x < cols; ++x) h[x] = 0.f;
+    for (int t = 0; t < window; ++t)
+      for (int x = 0; x < cols; ++x) h[x] += in[x + t];
+  }
+  for (int y = 0; y < rows; ++y) {
+    float* o = out.ptr<float>(y);
+    for (int x = 0; x < cols; ++x) o[x] = 0.f;
+    for (int t = 0; t < window; ++t) {
+      const float* h = row_sums.ptr<float>(y + pad - left + t);
+      for (int x = 0; x < cols; ++x) o[x] += h[x];
+    }
+  }
+}
+
+}  // namespace
+
+void aggregateScores(cv::Mat& slice, const cv::Mat& mask, int iterations, int window,
+                     ScoreAggregationScratch& scratch) {
+  if (iterations <= 0 || window <= 1) return;
+  if (slice.type() != CV_32F || mask.type() != CV_8U || mask.size() != slice.size()) {
+    throw Error("aggregateScores: needs a CV_32F slice and a CV_8U mask of its size");
+  }
+  const int rows = slice.rows, cols = slice.cols, pad = window;  // pad >= max(left, right)
+  const cv::Size padded_size(cols + 2 * pad, rows + 2 * pad);
+  scratch.values.create(padded_size, CV_32F);
+  scratch.row_sums.create(padded_size, CV_32F);
+  scratch.sums.create(slice.size(), CV_32F);
+  scratch.inv_count.create(slice.size(), CV_32F);
+  scratch.values.setTo(0.f);
+  cv::Mat inner = scratch.values(cv::Rect(pad, pad, cols, rows));
+  // The valid pixels (a score, inside the mask) as 1s, for their count per window.
+  for (int y = 0; y < rows; ++y) {
+    const float* s = slice.ptr<float>(y);
+    const uchar* m = mask.ptr<uchar>(y);
+    float* v = inner.ptr<float>(y);
+    for (int x = 0; x < cols; ++x) v[x] = (m[x] && s[x] == s[x]) ? 1.f : 0.f;  // NaN != NaN
+  }
+  paddedBoxSum(scratch.values, window, pad, scratch.row_sums, scratch.sums);
+  for (int y = 0; y < rows; ++y) {
+    const float* s = slice.ptr<float>(y);
+    const float* c = scratch.sums.ptr<float>(y);
+    float* v = inner.ptr<float>(y);
+    float* inv = scratch.inv_count.ptr<float>(y);
+    for (int x = 0; x < cols; ++x) {
+      const bool valid = v[x] > 0.f;
+      inv[x] = valid ? 1.f / c[x] : 0.f;  // a valid pixel counts itself: c >= 1
+      v[x] = valid ? s[x] : 0.f;
+    }
+  }
+  for (int it = 0; it < iterations; ++it) {
+    paddedBoxSum(scratch.values, window, pad, scratch.row_sums, scratch.sums);
+    for (int y = 0; y < rows; ++y) {
+      const float* sum = scratch.sums.ptr<float>(y);
+      const float* inv = scratch.inv_count.ptr<float>(y);
+      float* v = inner.ptr<float>(y);
+      for (int x = 0; x < cols; ++x) v[x] = sum[x] * inv[x];  // 0 where invalid
+    }
+  }
+  for (int y = 0; y < rows; ++y) {
+    const float* v = inner.ptr<float>(y);
+    const float* inv = scratch.inv_count.ptr<float>(y);
+    float* s = slice.ptr<float>(y);
+    for (int x = 0; x < cols; ++x)
+      if (inv[x] > 0.f) s[x] = v[x];
+  }
+}
+
 CostVolume buildEpipolarCostVolume(const FeatureMap& fa, const FeatureMap& fb,
                                    const EpipolarSearch& search, const EpipolarCostOptions& o,
                                    const std::vector<ScaledFeatures>& levels_a,
@@ -467,29 +559,37 @@ CostVolume buildEpipolarCostVolume(const FeatureMap& fa, const FeatureMap& fb,
     scoreFloat(fa, fb, search, pa, pb, slices);
   }
   cv::parallel_for_(cv::Range(0, n), [&](const cv::Range& r) {
+    ScoreAggregationScratch scratch;
     for (int k = r.start; k < r.end; ++k)
-      aggregateSlice(slices[k], search.mask, o.aggregation_iterations, o.aggregation_window);
+      aggregateScores(slices[k], search.mask, o.aggregation_iterations, o.aggregation_window,
+                      scratch);
   });
 
   CostVolume costs(roi.height, roi.width, n);
   costs.fill(static_cast<int16_t>(std::min(o.out_of_view_cost, o.max_cost)));
+  // Row by row, label-major inside a row: the slices are read as rows rather than one value of
+  // each of n slices per pixel.
   cv::parallel_for_(cv::Range(0, roi.height), [&](const cv::Range& r) {
-    std::vector<float> s(n);
+    std::vector<const float*> rows(n);
+    std::vector<float> best(roi.width);
+    const float max_cost = static_cast<float>(o.max_cost);
     for (int y = r.start; y < r.end; ++y) {
       const uchar* m = search.mask.ptr<uchar>(y);
+      for (int k = 0; k < n; ++k) rows[k] = slices[k].ptr<float>(y);
+      std::fill(best.begin(), best.end(), -std::numeric_limits<float>::infinity());
+      for (int k = 0; k < n; ++k) {
+        const float* s = rows[k];
+        for (int x = 0; x < roi.width; ++x) best[x] = s[x] > best[x] ? s[x] : best[x];  // not NaN
+      }
       for (int x = 0; x < roi.width; ++x) {
-        if (!m[x]) continue;
-        float best = -std::numeric_limits<float>::infinity();
-        for (int k = 0; k < n; ++k) {
-          s[k] = slices[k].at<float>(y, x);
-          if (s[k] == s[k]) best = std::max(best, s[k]);
-        }
-        if (!std::isfinite(best)) continue;  // every label out of view
+        // Outside the mask, or every label out of view: the neutral cost stays.
+        if (!m[x] || !std::isfinite(best[x])) continue;
         int16_t* c = costs.at(y, x);
         for (int k = 0; k < n; ++k) {
-          if (s[k] != s[k]) continue;  // out of view: keep the neutral cost
-          const float v = std::round(o.cost_per_score * (best - s[k]));
-          c[k] = static_cast<int16_t>(std::min(v, static_cast<float>(o.max_cost)));
+          const float s = rows[k][x];
+          if (s != s) continue;  // out of view: keep the neutral cost
+          c[k] = static_cast<int16_t>(
+              std::min(std::round(o.cost_per_score * (best[x] - s)), max_cost));
         }
       }
     }

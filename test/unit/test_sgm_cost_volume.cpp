@@ -291,4 +291,89 @@ TEST(EpipolarCostVolume, Int8HandlesNonFiniteFeaturesAsTheFloatPathDoes) {
   EXPECT_LE(compareCosts(c8, c32, s).worst, 1);
 }
 
+namespace {
+
+// The paper's aggregation written the obvious way: `iterations` times, each valid pixel takes
+// the mean of the valid pixels of its window x window neighbourhood (anchor window / 2).
+cv::Mat referenceAggregation(const cv::Mat& slice, const cv::Mat& mask, int iterations,
+                             int window) {
+  cv::Mat valid(slice.size(), CV_8U);
+  for (int y = 0; y < slice.rows; ++y)
+    for (int x = 0; x < slice.cols; ++x)
+      valid.at<uchar>(y, x) = mask.at<uchar>(y, x) && std::isfinite(slice.at<float>(y, x));
+  cv::Mat values = slice.clone();
+  const int left = window / 2;
+  for (int it = 0; it < iterations; ++it) {
+    cv::Mat next = values.clone();
+    for (int y = 0; y < slice.rows; ++y) {
+      for (int x = 0; x < slice.cols; ++x) {
+        if (!valid.at<uchar>(y, x)) continue;
+        double sum = 0;
+        int count = 0;
+        for (int yy = y - left; yy < y - left + window; ++yy) {
+          for (int xx = x - left; xx < x - left + window; ++xx) {
+            if (yy < 0 || xx < 0 || yy >= slice.rows || xx >= slice.cols) continue;
+            if (!valid.at<uchar>(yy, xx)) continue;
+            sum += values.at<float>(yy, xx);
+            ++count;
+          }
+        }
+        next.at<float>(y, x) = static_cast<float>(sum / count);
+      }
+    }
+    values = next;
+  }
+  return values;
+}
+
+}  // namespace
+
+TEST(ScoreAggregation, EqualsTheWindowMeanOverValidPixels) {
+  std::mt19937 rng(7);
+  std::uniform_real_distribution<float> u(-3.f, 3.f);
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  ScoreAggregationScratch scratch;  // reused across the cases, as the cost volume does
+  for (const int window : {5, 3, 4}) {
+    cv::Mat slice(23, 31, CV_32F), mask(23, 31, CV_8U, cv::Scalar(255));
+    for (int y = 0; y < slice.rows; ++y)
+      for (int x = 0; x < slice.cols; ++x) slice.at<float>(y, x) = u(rng);
+    for (int i = 0; i < 60; ++i) slice.at<float>(rng() % slice.rows, rng() % slice.cols) = nan;
+    cv::rectangle(mask, cv::Rect(20, 3, 8, 9), cv::Scalar(0), cv::FILLED);  // a hole
+    const cv::Mat expected = referenceAggregation(slice, mask, 4, window);
+    cv::Mat got = slice.clone();
+    aggregateScores(got, mask, 4, window, scratch);
+    int changed = 0;
+    for (int y = 0; y < slice.rows; ++y) {
+      for (int x = 0; x < slice.cols; ++x) {
+        const float e = expected.at<float>(y, x), g = got.at<float>(y, x);
+        changed += g != slice.at<float>(y, x);
+        if (std::isnan(e)) {
+          EXPECT_TRUE(std::isnan(g)) << "window " << window << " at " << x << "," << y;
+        } else {  // outside the mask the score is kept as it was
+          EXPECT_NEAR(g, e, 1e-5f) << "window " << window << " at " << x << "," << y;
+        }
+      }
+    }
+    EXPECT_GT(changed, 500) << "window " << window;
+  }
+}
+
+TEST(ScoreAggregation, HandCase) {
+  // One row 0 0 9 0 0, a 3-wide window, one iteration: the middle three average three pixels,
+  // the ends two (the border is not a pixel).
+  cv::Mat slice = (cv::Mat_<float>(1, 5) << 0, 0, 9, 0, 0);
+  ScoreAggregationScratch scratch;
+  aggregateScores(slice, cv::Mat(1, 5, CV_8U, cv::Scalar(255)), 1, 3, scratch);
+  const float expected[5] = {0.f, 3.f, 3.f, 3.f, 0.f};
+  for (int x = 0; x < 5; ++x) EXPECT_FLOAT_EQ(slice.at<float>(0, x), expected[x]) << x;
+  // A NaN neighbour is no evidence: the mean is over the others, and it stays NaN.
+  slice = (cv::Mat_<float>(1, 3) << 2, std::nanf(""), 4);
+  aggregateScores(slice, cv::Mat(1, 3, CV_8U, cv::Scalar(255)), 1, 3, scratch);
+  EXPECT_FLOAT_EQ(slice.at<float>(0, 0), 2.f);
+  EXPECT_TRUE(std::isnan(slice.at<float>(0, 1)));
+  EXPECT_FLOAT_EQ(slice.at<float>(0, 2), 4.f);
+  cv::Mat wrong(1, 3, CV_64F, cv::Scalar(0));
+  EXPECT_THROW(aggregateScores(wrong, cv::Mat(1, 3, CV_8U, cv::Scalar(255)), 1, 3, scratch), Error);
+}
+
 }  // namespace semantic_flow

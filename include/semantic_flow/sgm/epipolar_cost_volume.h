@@ -82,6 +82,18 @@ struct EpipolarCostOptions {
   bool int8 = true;
 };
 
+// Buffers of aggregateScores, kept between calls (one per thread).
+struct ScoreAggregationScratch {
+  cv::Mat values, row_sums, sums, inv_count;
+};
+
+// The paper's cost aggregation (section 3.3) on one label's scores: `iterations` times the mean
+// over a window x window neighbourhood (cv::boxFilter's anchor) of the pixels that have a score
+// (finite, inside `mask`); pixels without one keep theirs (NaN). Throws Error on a slice that
+// is not CV_32F or a mask that is not CV_8U of its size.
+void aggregateScores(cv::Mat& slice, const cv::Mat& mask, int iterations, int window,
+                     ScoreAggregationScratch& scratch);
+
 // Costs of `search` between features of image A and image B (full-image feature maps).
 // Throws Error when the search does not fit the feature maps or has no labels.
 //
