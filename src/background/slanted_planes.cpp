@@ -16,13 +16,31 @@ namespace {
 
 constexpr float kNaN = std::numeric_limits<float>::quiet_NaN();
 
+// A pixel with an omega, in the form the plane fits read (no per-pixel map lookups).
+struct DataPixel {
+  double ux, uy;  // position about the superpixel's centre
+  float omega, delta, weight;
+};
+
 struct Superpixel {
   std::vector<int> pixels;  // y * width + x
   Eigen::Vector2d centre = Eigen::Vector2d::Zero();
   Eigen::Vector3d lab = Eigen::Vector3d::Zero();
   Eigen::Vector3d plane = Eigen::Vector3d::Zero();  // (A, B, C) about the centre
   int data = 0;                                     // pixels with an omega
+  std::vector<DataPixel> data_pixels;
+  // sum over the pixels of delta^2 u u^T, u = (x - cx, y - cy, 1): the coplanar couplings and
+  // residuals are quadratic forms in it, so they need no pass over the pixels.
+  Eigen::Matrix3d moments = Eigen::Matrix3d::Zero();
 };
+
+// Maps u about centre `from` to the same pixel's u about centre `to`.
+Eigen::Matrix3d recentre(const Eigen::Vector2d& from, const Eigen::Vector2d& to) {
+  Eigen::Matrix3d t = Eigen::Matrix3d::Identity();
+  t(0, 2) = from.x() - to.x();
+  t(1, 2) = from.y() - to.y();
+  return t;
+}
 
 struct Pair {
   int i = 0, j = 0;
@@ -130,6 +148,13 @@ class PlaneModel {
       if (s.pixels.empty()) continue;
       s.centre /= static_cast<double>(s.pixels.size());
       s.lab /= static_cast<double>(s.pixels.size());
+      for (int idx : s.pixels) {
+        const Eigen::Vector3d u(idx % W_ - s.centre.x(), idx / W_ - s.centre.y(), 1.0);
+        const double d = dl(idx);
+        s.moments += d * d * u * u.transpose();
+        if (std::isfinite(om(idx)))
+          s.data_pixels.push_back({u.x(), u.y(), om(idx), dl(idx), wt(idx)});
+      }
       if (k < sp_.size()) {
         const Superpixel& old = sp_[k];
         s.plane = old.plane;
@@ -235,14 +260,13 @@ class PlaneModel {
     Eigen::Matrix3d M = Eigen::Matrix3d::Zero();
     Eigen::Vector3d v = Eigen::Vector3d::Zero();
     const double t = o_.data_huber_px;
-    for (int idx : s.pixels) {
-      const float w0 = om(idx);
-      if (!std::isfinite(w0)) continue;
-      const double d = dl(idx);
-      const Eigen::Vector3d a = coords(k, idx);
+    for (const DataPixel& px : s.data_pixels) {
+      const float w0 = px.omega;
+      const double d = px.delta;
+      const Eigen::Vector3d a(px.ux, px.uy, 1.0);
       const double r = d * (a.dot(s.plane) - w0);
       const double irls = std::abs(r) <= t ? 1.0 : t / std::abs(r);
-      const double w = o_.lambda_data * wt(idx) * irls * d * d;
+      const double w = o_.lambda_data * px.weight * irls * d * d;
       M += w * a * a.transpose();
       v += w * w0 * a;
     }
@@ -258,11 +282,17 @@ class PlaneModel {
           v += scale * d * d * eval(other, idx) * a;
         };
         if (p.type == BoundaryType::kCoplanar) {
+          // The sum of add() over both superpixels' pixels, from their moments.
           const Superpixel& so = sp_[static_cast<size_t>(other)];
           const double scale =
               o_.lambda_smooth / static_cast<double>(s.pixels.size() + so.pixels.size());
-          for (int idx : s.pixels) add(idx, scale);
-          for (int idx : so.pixels) add(idx, scale);
+          for (const Superpixel* sj : {static_cast<const Superpixel*>(&s), &so}) {
+            const Eigen::Matrix3d to_k = recentre(sj->centre, s.centre);
+            const Eigen::Matrix3d to_other = recentre(sj->centre, so.centre);
+            const Eigen::Matrix3d g = to_k * sj->moments;
+            M += scale * g * to_k.transpose();
+            v += scale * g * (to_other.transpose() * so.plane);
+          }
         } else {
           const double scale = o_.lambda_smooth / static_cast<double>(p.border.size());
           for (int idx : p.border) add(idx, scale);
@@ -292,12 +322,24 @@ class PlaneModel {
     return pixels.empty() ? 0 : sum / static_cast<double>(pixels.size());
   }
 
+  // pairResidual over the pixels of both superpixels, from their moments: the plane
+  // difference is linear in u, so its weighted squares sum to a quadratic form.
+  double coplanarResidual(const Pair& p) const {
+    const Superpixel& si = sp_[static_cast<size_t>(p.i)];
+    const Superpixel& sj = sp_[static_cast<size_t>(p.j)];
+    double sum = 0;
+    for (const Superpixel* s : {&si, &sj}) {
+      const Eigen::Vector3d w = recentre(s->centre, si.centre).transpose() * si.plane -
+                                recentre(s->centre, sj.centre).transpose() * sj.plane;
+      sum += w.dot(s->moments * w);
+    }
+    const size_t n = si.pixels.size() + sj.pixels.size();
+    return n == 0 ? 0 : std::max(0.0, sum) / static_cast<double>(n);
+  }
+
   void updateTypes() {
     for (Pair& p : pairs_) {
-      std::vector<int> both = sp_[static_cast<size_t>(p.i)].pixels;
-      const auto& pj = sp_[static_cast<size_t>(p.j)].pixels;
-      both.insert(both.end(), pj.begin(), pj.end());
-      const double e_cop = pairResidual(p, both);
+      const double e_cop = coplanarResidual(p);
       const double e_hin = o_.lambda_hinge + pairResidual(p, p.border);
       int i_front = 0;
       for (int idx : p.border) i_front += sign_ * (eval(p.i, idx) - eval(p.j, idx)) > 0 ? 1 : 0;
