@@ -43,9 +43,14 @@ struct SlantedPlaneOptions {
   int superpixel_size = 20;  // SLIC region size S (pixels)
   float slic_ruler = 15.f;   // SLIC compactness
   int slic_iterations = 10;
-  int rounds = 5;        // block-coordinate-descent rounds
+  // Block-coordinate-descent rounds and the data term's Huber threshold (px of disparity),
+  // chosen on the validation scenes (first 8 pairs of sf_scenes --seed 2002, sf_run --scale
+  // 0.5, Fl-bg occ): 5 rounds / 2 px 21.16 %, 1 px 19.86, 0.5 px 19.88, 4 px 22.11; 1 px with
+  // 7 / 10 / 15 rounds 19.58 / 19.25 / 19.17. A lower threshold makes the planes less pulled by
+  // the SGM's and the extrapolation's outliers; more rounds let the assignment settle.
+  int rounds = 10;
   int plane_sweeps = 3;  // Gauss-Seidel sweeps of the plane block per round
-  double data_huber_px = 2.0;
+  double data_huber_px = 1.0;
   // Weight of pixels whose omega was extrapolated rather than matched (w_p; matched: 1).
   double extrapolated_weight = 0.5;
   double lambda_data = 1.0;
