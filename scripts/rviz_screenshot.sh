@@ -109,13 +109,14 @@ main_window_shown() {
   xwininfo -root -tree 2>/dev/null | grep -q '"semantic_flow.rviz - RViz": .* 1024x768+0+0'
 }
 region() { "$convert" "$1" -crop "$2" +repage -format "$3" info:; }
-flow_panel="430x90+0+203"
+flow_panel="430x90+0+203"  # rviz/semantic_flow.rviz's flow colour panel at 1024x768
 
 before="${out%.png}_before.png"
 # One run of the demo with both screenshots. 0: taken; 1: failed; 3: rviz crashed before the
-# second one; 4: rviz had not drawn its main window when the first flow came. rviz 1.14 under Xvfb and software GL died at start-up in 4 of ~15 runs (a segfault,
-# heap corruption as the first frame came in), before the drive waited a moment after rviz
-# subscribed (~viewer_settle); none in 6 runs since, then twice in a row in one clean-clone CI
+# second one; 4: rviz had not drawn its main window when the first flow came. rviz 1.14 under
+# Xvfb and software GL died at start-up in 4 of ~15 runs (a segfault, heap corruption as the
+# first frame came in), before the drive waited a moment after rviz subscribed
+# (~viewer_settle); none in 6 runs since, then twice in a row in one clean-clone CI
 # (2026-12-15: "free(): invalid next size" and a segfault inside rviz, nothing of ours on the
 # stack). Three retries stay as a backstop; the screenshots' checks below are unchanged.
 shoot() {
@@ -184,8 +185,8 @@ check() {  # check NAME VALUE OP LIMIT
 }
 echo "rviz_screenshot: $out"
 # name:geometry of each image panel of rviz/semantic_flow.rviz at 1024x768.
-for panel in "input image:430x90+0+85" "flow colour:430x90+0+203" "confidence:430x90+0+322" \
-  "instances and epipoles:430x90+0+440"; do  # flow colour = $flow_panel
+for panel in "input image:430x90+0+85" "flow colour:$flow_panel" "confidence:430x90+0+322" \
+  "instances and epipoles:430x90+0+440"; do
   name="${panel%%:*}"
   geom="${panel#*:}"
   check "$name panel: standard deviation" "$(region "$out" "$geom" '%[fx:standard_deviation]')" '>' 0.03

@@ -27,8 +27,7 @@ struct Superpixel {
   Eigen::Vector2d centre = Eigen::Vector2d::Zero();
   Eigen::Vector3d lab = Eigen::Vector3d::Zero();
   Eigen::Vector3d plane = Eigen::Vector3d::Zero();  // (A, B, C) about the centre
-  int data = 0;                                     // pixels with an omega
-  std::vector<DataPixel> data_pixels;
+  std::vector<DataPixel> data_pixels;               // the pixels with an omega
   // sum over the pixels of delta^2 u u^T, u = (x - cx, y - cy, 1): the coplanar couplings and
   // residuals are quadratic forms in it, so they need no pass over the pixels.
   Eigen::Matrix3d moments = Eigen::Matrix3d::Zero();
@@ -140,7 +139,6 @@ class PlaneModel {
         s.centre += Eigen::Vector2d(x, y);
         const cv::Vec3b c = lab_.at<cv::Vec3b>(y, x);
         s.lab += Eigen::Vector3d(c[0], c[1], c[2]);
-        s.data += std::isfinite(om(idx)) ? 1 : 0;
       }
     }
     for (size_t k = 0; k < next.size(); ++k) {
@@ -214,13 +212,11 @@ class PlaneModel {
     for (size_t k = 0; k < sp_.size(); ++k) {
       Superpixel& s = sp_[k];
       s.plane.setZero();
-      if (s.data == 0) continue;
+      if (s.data_pixels.empty()) continue;
       known[k] = 1;
       double sum = 0;
-      int m = 0;
-      for (int idx : s.pixels)
-        if (std::isfinite(om(idx))) sum += om(idx), ++m;
-      s.plane(2) = sum / m;
+      for (const DataPixel& px : s.data_pixels) sum += px.omega;
+      s.plane(2) = sum / static_cast<double>(s.data_pixels.size());
       for (int it = 0; it < 4; ++it) solve(static_cast<int>(k), false);
     }
     int empty = 0;

@@ -106,6 +106,19 @@ inline void prefetchInt8(const detail::QuantizedMap& qb, float x, float y, int w
   }
 }
 
+// |(x, y) - o'| (o' = the search's epipole). Not hypot: 2x per label in the costs.
+inline float distanceToEpipole(const EpipolarSearch& search, float x, float y) {
+  const float dx = x - search.epipole.x, dy = y - search.epipole.y;
+  return std::sqrt(dx * dx + dy * dy);
+}
+
+// EpipolarSearch::expansion of a label at image-B position `p` for a pixel whose origin lies
+// `from` pixels from the epipole.
+inline float expansionFrom(const EpipolarSearch& search, float from, cv::Point2f p) {
+  if (!search.has_epipole || !(from > 1e-3f)) return 1.f;
+  return distanceToEpipole(search, p.x, p.y) / from;
+}
+
 // search.position(x, y, k) of every integer label k, without its per-label clamping and map
 // lookups (the same arithmetic: an integer label is its own step).
 void labelPositions(const EpipolarSearch& search, int x, int y, cv::Point2f* pos) {
@@ -204,22 +217,14 @@ LevelChoice chooseLevels(const Pyramid& pa, const Pyramid& pb, float expansion) 
   return c;
 }
 
-// search.expansion(x, y, k) of every integer label k from its position `pos[k]` (the same
-// arithmetic, the pixel's distance to the epipole computed once).
+// search.expansion(x, y, k) of every integer label k from its position `pos[k]`, the pixel's
+// distance to the epipole computed once.
 void labelExpansions(const EpipolarSearch& search, int x, int y, const cv::Point2f* pos,
                      float* expansion) {
   const int n = search.labels();
   const cv::Vec2f q = search.origin.at<cv::Vec2f>(y, x);
-  const float fx = q[0] - search.epipole.x, fy = q[1] - search.epipole.y;
-  const float from = std::sqrt(fx * fx + fy * fy);
-  if (!search.has_epipole || !(from > 1e-3f)) {
-    std::fill(expansion, expansion + n, 1.f);
-    return;
-  }
-  for (int k = 0; k < n; ++k) {
-    const float tx = pos[k].x - search.epipole.x, ty = pos[k].y - search.epipole.y;
-    expansion[k] = std::sqrt(tx * tx + ty * ty) / from;
-  }
+  const float from = search.has_epipole ? distanceToEpipole(search, q[0], q[1]) : 0.f;
+  for (int k = 0; k < n; ++k) expansion[k] = expansionFrom(search, from, pos[k]);
 }
 
 // fp32 scores of every label into `slices` (NaN where a label leaves image B), with the
@@ -410,12 +415,7 @@ cv::Point2f EpipolarSearch::position(int x, int y, float label) const {
 float EpipolarSearch::expansion(int x, int y, float label) const {
   if (!has_epipole) return 1.f;
   const cv::Vec2f q = origin.at<cv::Vec2f>(y, x);
-  const float fx = q[0] - epipole.x, fy = q[1] - epipole.y;
-  const float from = std::sqrt(fx * fx + fy * fy);
-  const cv::Point2f p = position(x, y, label);
-  const float tx = p.x - epipole.x, ty = p.y - epipole.y;
-  const float to = std::sqrt(tx * tx + ty * ty);  // not hypot: 2x per label in the costs
-  return from > 1e-3f ? to / from : 1.f;
+  return expansionFrom(*this, distanceToEpipole(*this, q[0], q[1]), position(x, y, label));
 }
 
 EpipolarSearch makeEpipolarSearch(const EpipolarLineField& field, const cv::Rect& roi,
