@@ -13,6 +13,7 @@
 #include "semantic_flow/error.h"
 #include "semantic_flow/geometry/epipolar.h"
 #include "semantic_flow/geometry/epipolar_lines.h"
+#include "semantic_flow/percentile.h"
 #include "semantic_flow/sgm/bidirectional_sgm.h"
 #include "semantic_flow/sgm/object_flow.h"
 
@@ -24,13 +25,6 @@ constexpr float kNaN = std::numeric_limits<float>::quiet_NaN();
 
 double since(Clock::time_point t0) {
   return std::chrono::duration<double>(Clock::now() - t0).count();
-}
-
-double percentile(std::vector<double> v, double q) {
-  if (v.empty()) return 0;
-  const size_t i = std::min(v.size() - 1, static_cast<size_t>(q * (v.size() - 1) + 0.5));
-  std::nth_element(v.begin(), v.begin() + static_cast<std::ptrdiff_t>(i), v.end());
-  return v[i];
 }
 
 cv::Mat toGrey(const cv::Mat& image) {

@@ -10,16 +10,11 @@
 #include "semantic_flow/error.h"
 #include "semantic_flow/geometry/epipolar.h"
 #include "semantic_flow/geometry/epipolar_lines.h"
+#include "semantic_flow/percentile.h"
 #include "semantic_flow/sgm/bidirectional_sgm.h"
 
 namespace semantic_flow {
 namespace {
-
-float percentile(std::vector<float> v, double q) {
-  const size_t i = std::min(v.size() - 1, static_cast<size_t>(q * (v.size() - 1) + 0.5));
-  std::nth_element(v.begin(), v.begin() + static_cast<std::ptrdiff_t>(i), v.end());
-  return v[i];
-}
 
 // The object's semi-dense flow is the network's confident matches inside its mask.
 void useNetworkMatches(ObjectFlowResult& r, const cv::Mat& mask, const FlowField& confident,
