@@ -215,9 +215,12 @@ BackgroundGeometry estimateBackgroundGeometry(const cv::Mat& image1, const cv::M
   // of the image SIFT ran on: at the processing scale it shrinks with it. Left at processing
   // pixels it let a plane explain the slow, distant parallax of a forward drive that the
   // sharper input-resolution keypoints resolve (sf_run on a synthetic set: one of 6 pairs
-  // flagged degenerate, its F good).
+  // flagged degenerate, its F good). The E refinement's robust scale is keypoint noise too.
   FundamentalOptions fo = o.fundamental;
-  if (hires) fo.homography_threshold_px /= std::max(fx, fy);
+  if (hires) {
+    fo.homography_threshold_px /= std::max(fx, fy);
+    fo.essential_refine_scale_px /= std::max(fx, fy);
+  }
   g.fit = estimateFundamental(g.p1, g.p2, fo, prior_F);
   if (intrinsics_known) {
     g.has_essential = true;

@@ -474,6 +474,17 @@ EssentialFit estimateEssential(const std::vector<cv::Point2f>& p1,
   fit.cheirality_inliers = cv::recoverPose(toCv(fit.E), p1, p2, Kcv, R, t, pose_mask);
   fit.R = fromCv(R);
   fit.t = Eigen::Vector3d(t.at<double>(0), t.at<double>(1), t.at<double>(2));
+  if (o.essential_refine_scale_px > 0) {
+    MotionRefinementOptions ro;
+    ro.inlier_threshold_px = o.inlier_threshold_px;
+    ro.scale_px = o.essential_refine_scale_px;
+    fit.refinement = refineMotion(m.p1, m.p2, K, &fit.R, &fit.t, ro);
+    if (fit.refinement.refined) {
+      fit.E = skew(fit.t) * fit.R;
+      fit.E /= fit.E.norm();
+      scoreAll(fundamentalFromEssential(fit.E, K, K), m, o, &fit);
+    }
+  }
   finalChecks(m, o, &fit);
   return fit;
 }

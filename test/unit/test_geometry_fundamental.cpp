@@ -148,6 +148,24 @@ TEST(FundamentalEstimation, EssentialPathAndConversions) {
   EXPECT_NEAR(svd.singularValues()(2), 0, 1e-9);
 }
 
+TEST(FundamentalEstimation, EssentialRefinementFitsTheTruthBetter) {
+  // OpenCV's 5-point RANSAC result refined on its matches (refineMotion) against the raw one.
+  const Eigen::Matrix3d K = kittiK();
+  const TwoViews tv = makeViews(K, kR, kT, 300, 0.3, 0.15, 29);
+  FundamentalOptions raw_options;
+  raw_options.essential_refine_scale_px = 0;
+  const EssentialFit raw = estimateEssential(tv.p1, tv.p2, K, raw_options);
+  const EssentialFit refined = estimateEssential(tv.p1, tv.p2, K);
+  ASSERT_TRUE(raw.ok() && refined.ok()) << raw.reason << refined.reason;
+  EXPECT_FALSE(raw.refinement.refined);
+  EXPECT_TRUE(refined.refinement.refined);
+  EXPECT_GT(refined.refinement.matches_used, 200);
+  const double e_raw = medianTrueError(raw.F, tv), e_refined = medianTrueError(refined.F, tv);
+  EXPECT_LT(e_refined, e_raw);
+  EXPECT_LT(e_refined, 0.1) << "raw " << e_raw;
+  EXPECT_NEAR(refined.t.norm(), 1.0, 1e-12);
+}
+
 TEST(FundamentalEstimation, DegenerateInputsReportAStatus) {
   const Eigen::Matrix3d K = kittiK();
   const TwoViews tv = makeViews(K, kR, kT, 100, 0.0, 0.0, 3);

@@ -24,6 +24,8 @@
 #include <Eigen/Core>
 #include <opencv2/core.hpp>
 
+#include "semantic_flow/geometry/motion_refinement.h"
+
 namespace semantic_flow {
 
 enum class FitStatus { Ok, TooFewMatches, Degenerate, BadFit };
@@ -55,6 +57,12 @@ struct FundamentalOptions {
   double homography_threshold_px = 1.5;
   // BadFit: fewer than this fraction of the matches (or fewer than min_matches) are inliers.
   double min_inlier_ratio = 0.5;
+  // estimateEssential only: the Cauchy scale (pixels) of the robust Levenberg-Marquardt
+  // refinement of the 5-point result on its matches (refineMotion); <= 0 skips it. 0.1 px is
+  // SIFT's noise at its own resolution; validation (sf_run --scale 0.5, background SIFT at the
+  // input resolution, i.e. 0.05 at the processing scale): Fl-bg 19.25 % unrefined, 18.35 at
+  // 0.05, 18.45 at 0.1, 18.64 at 0.2, 18.90 at 0.5.
+  double essential_refine_scale_px = 0.1;
 };
 
 struct EpipolarFit {
@@ -90,7 +98,8 @@ struct EssentialFit : EpipolarFit {
   // The motion X2 = R X1 + t (camera 1 to camera 2) recovered from E; |t| = 1 (scale unknown).
   Eigen::Matrix3d R = Eigen::Matrix3d::Identity();
   Eigen::Vector3d t = Eigen::Vector3d::Zero();
-  int cheirality_inliers = 0;  // matches in front of both cameras for (R, t)
+  int cheirality_inliers = 0;   // matches in front of both cameras for OpenCV's (R, t)
+  MotionRefinement refinement;  // what refineMotion made of OpenCV's (R, t); E, R, t are after it
 };
 
 // Same checks and scoring as estimateFundamental (the options' inlier threshold drives
