@@ -57,11 +57,13 @@ struct FundamentalOptions {
   double homography_threshold_px = 1.5;
   // BadFit: fewer than this fraction of the matches (or fewer than min_matches) are inliers.
   double min_inlier_ratio = 0.5;
-  // estimateEssential only: the Cauchy scale (pixels) of the robust Levenberg-Marquardt
-  // refinement of the 5-point result on its matches (refineMotion); <= 0 skips it. 0.1 px is
-  // SIFT's noise at its own resolution; validation (sf_run --scale 0.5, background SIFT at the
-  // input resolution, i.e. 0.05 at the processing scale): Fl-bg 19.25 % unrefined, 18.35 at
-  // 0.05, 18.45 at 0.1, 18.64 at 0.2, 18.90 at 0.5.
+  // estimateEssential only: the Cauchy scale (pixels of the matches' coordinates) of the robust
+  // Levenberg-Marquardt refinement of the 5-point result on its matches (refineMotion); <= 0
+  // skips it. 0.1 px is SIFT's noise at its own resolution; the background divides it by the
+  // SIFT-to-processing scale factor like its other keypoint thresholds. Validation (sf_run
+  // --scale 0.5, SIFT on the input images), Fl-bg by the scale at the processing resolution:
+  // 19.25 % unrefined, 18.41 at 0.025, 18.35 at 0.05 (this default), 18.45 at 0.1, 18.64 at
+  // 0.2, 18.90 at 0.5.
   double essential_refine_scale_px = 0.1;
 };
 
