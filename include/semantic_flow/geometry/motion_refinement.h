@@ -30,8 +30,9 @@ struct MotionRefinement {
 // F = K^-T [t]x R K^-1. R and t are updated in place; |t| = 1 on return.
 //
 // Why: OpenCV's 5-point RANSAC returns its minimal-sample E, scored by inlier count, without a
-// final fit to all its inliers. On the synthetic scenes its epipole was 2-60 px off where the
-// true motion fitted the same SIFT matches better (median 0.05-0.08 px against 0.13-0.23 px).
+// final fit to all its inliers. On 6 synthetic pairs at half scale its epipole was 3-63 px off
+// while the true motion fitted the same SIFT matches better (median symmetric distance
+// 0.05-0.20 px against 0.10-0.26 px).
 // Gold-standard refinement of the RANSAC result on its inliers is what Hartley & Zisserman
 // (sec. 11.4.3) prescribe; the robust loss keeps the near-threshold matches (a mismatch close
 // to its line) from pulling it.
