@@ -103,6 +103,10 @@ void addPipelineArguments(CliArgs& args) {
               false, std::to_string(d.object.cost.cost_per_score))
       .option("ransac-threshold", "PX", "RANSAC inlier distance to the epipolar line", false,
               std::to_string(d.object.fundamental.inlier_threshold_px))
+      .option("essential-refine-scale", "PX",
+              "Cauchy scale of the 5-point E's robust refinement, in pixels of the matches' image "
+              "(SIFT: the input image); 0 = OpenCV's RANSAC E as it comes",
+              false, std::to_string(d.background.fundamental.essential_refine_scale_px))
       .option("mask-erosion", "PX", "erode (>0) / dilate (<0) instance masks", false,
               std::to_string(d.mask_erosion_px))
       .option("superpixel-size", "PX", "slanted-plane superpixel size", false,
@@ -168,6 +172,10 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   }
   o.object.fundamental.inlier_threshold_px = args.getDouble("ransac-threshold");
   o.background.fundamental.inlier_threshold_px = args.getDouble("ransac-threshold");
+  const double refine_scale = args.getDouble("essential-refine-scale");
+  if (!(refine_scale >= 0)) throw Error("--essential-refine-scale must be >= 0");
+  o.object.fundamental.essential_refine_scale_px = refine_scale;
+  o.background.fundamental.essential_refine_scale_px = refine_scale;
   o.object.cost.aggregation_iterations = o.aggregation.iterations;
   o.object.cost.aggregation_window = o.aggregation.window;
   o.background.cost.aggregation_iterations = o.aggregation.iterations;
