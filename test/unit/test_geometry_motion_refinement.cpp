@@ -61,6 +61,11 @@ Eigen::Vector2d epipole(const Eigen::Matrix3d& K, const Eigen::Vector3d& t) {
   return (K * t).hnormalized();
 }
 
+// How far t's epipole is from the true one, pixels.
+double epipoleErrorPx(const Eigen::Matrix3d& K, const Eigen::Vector3d& t) {
+  return (epipole(K, t) - epipole(K, kT)).norm();
+}
+
 // A start a few pixels of epipole and a few milliradians of rotation away from the truth.
 void perturbedStart(Eigen::Matrix3d* R, Eigen::Vector3d* t) {
   *R = Eigen::AngleAxisd(0.004, Eigen::Vector3d(0.3, 1, -0.2).normalized()) * kR;
@@ -73,7 +78,7 @@ TEST(MotionRefinement, ConvergesToTheTruthOnExactMatches) {
   Eigen::Matrix3d R;
   Eigen::Vector3d t;
   perturbedStart(&R, &t);
-  const double start_px = (epipole(K, t) - epipole(K, kT)).norm();
+  const double start_px = epipoleErrorPx(K, t);
   ASSERT_GT(start_px, 5.0);
   MotionRefinementOptions o;
   o.inlier_threshold_px = 50;  // the start is far off: keep every match
@@ -81,7 +86,7 @@ TEST(MotionRefinement, ConvergesToTheTruthOnExactMatches) {
   EXPECT_TRUE(r.refined);
   EXPECT_EQ(r.matches_used, 200);
   EXPECT_LT(r.cost_after, 1e-6 * r.cost_before);
-  EXPECT_LT((epipole(K, t) - epipole(K, kT)).norm(), 1e-3);
+  EXPECT_LT(epipoleErrorPx(K, t), 1e-3);
   EXPECT_LT(Eigen::AngleAxisd(R * kR.transpose()).angle(), 1e-7);
   EXPECT_NEAR(t.norm(), 1.0, 1e-12);
 }
@@ -94,14 +99,14 @@ TEST(MotionRefinement, NoisyMatchesWithOutliersMoveTheEpipoleTowardsTheTruth) {
   Eigen::Matrix3d R;
   Eigen::Vector3d t;
   perturbedStart(&R, &t);
-  const double start_px = (epipole(K, t) - epipole(K, kT)).norm();
+  const double start_px = epipoleErrorPx(K, t);
   MotionRefinementOptions o;
   o.inlier_threshold_px = 3;
   const MotionRefinement r = refineMotion(m.p1, m.p2, K, &R, &t, o);
   EXPECT_TRUE(r.refined);
   EXPECT_LT(r.cost_after, r.cost_before);
   EXPECT_LT(r.matches_used, 400);  // most mismatches are beyond 3 px of their lines
-  const double end_px = (epipole(K, t) - epipole(K, kT)).norm();
+  const double end_px = epipoleErrorPx(K, t);
   EXPECT_LT(end_px, 0.2 * start_px) << "start " << start_px << " px, end " << end_px << " px";
   EXPECT_LT(Eigen::AngleAxisd(R * kR.transpose()).angle(), 5e-4);
 }
