@@ -50,8 +50,8 @@ double epipolarDistance(const Eigen::Matrix3d& F, const Eigen::Vector2d& p1,
   return pointLineDistance(F * p1.homogeneous(), p2.homogeneous());
 }
 
-double sampsonDistance(const Eigen::Matrix3d& F, const Eigen::Vector2d& p1,
-                       const Eigen::Vector2d& p2) {
+double signedSampsonDistance(const Eigen::Matrix3d& F, const Eigen::Vector2d& p1,
+                             const Eigen::Vector2d& p2) {
   if (isZeroFundamental(F)) return 0.0;
   const Eigen::Vector3d x1 = p1.homogeneous();
   const Eigen::Vector3d x2 = p2.homogeneous();
@@ -59,7 +59,12 @@ double sampsonDistance(const Eigen::Matrix3d& F, const Eigen::Vector2d& p1,
   const Eigen::Vector3d l1 = F.transpose() * x2;
   const double den = l2.x() * l2.x() + l2.y() * l2.y() + l1.x() * l1.x() + l1.y() * l1.y();
   if (den < 1e-300) return std::numeric_limits<double>::infinity();
-  return std::abs(x2.dot(l2)) / std::sqrt(den);
+  return x2.dot(l2) / std::sqrt(den);
+}
+
+double sampsonDistance(const Eigen::Matrix3d& F, const Eigen::Vector2d& p1,
+                       const Eigen::Vector2d& p2) {
+  return std::abs(signedSampsonDistance(F, p1, p2));
 }
 
 Epipoles epipoles(const Eigen::Matrix3d& F) {

@@ -17,15 +17,6 @@ namespace {
 using Vec5 = Eigen::Matrix<double, 5, 1>;
 using Mat5 = Eigen::Matrix<double, 5, 5>;
 
-// Signed, so that its derivative is smooth through zero (the Jacobian needs the sign).
-double signedSampson(const Eigen::Matrix3d& F, const Eigen::Vector2d& p1,
-                     const Eigen::Vector2d& p2) {
-  const Eigen::Vector3d x1 = p1.homogeneous(), x2 = p2.homogeneous();
-  const Eigen::Vector3d l2 = F * x1, l1 = F.transpose() * x2;
-  const double den = l2.head<2>().squaredNorm() + l1.head<2>().squaredNorm();
-  return den > 1e-300 ? x2.dot(l2) / std::sqrt(den) : 0.0;
-}
-
 // The motion moved by a 5-vector: d(0..2) rotates R on the left (rotation vector), d(3), d(4)
 // move t along two directions orthogonal to it; t stays a unit vector.
 struct Motion {
@@ -57,7 +48,7 @@ class Problem {
     const Eigen::Matrix3d F = fundamental(m);
     used_.clear();
     for (size_t i = 0; i < p1_.size(); ++i) {
-      if (std::abs(signedSampson(F, p1_[i], p2_[i])) <= threshold) used_.push_back(i);
+      if (std::abs(signedSampsonDistance(F, p1_[i], p2_[i])) <= threshold) used_.push_back(i);
     }
   }
   size_t used() const { return used_.size(); }
@@ -66,7 +57,7 @@ class Problem {
     const Eigen::Matrix3d F = fundamental(m);
     double c = 0;
     for (size_t i : used_) {
-      const double r = signedSampson(F, p1_[i], p2_[i]);
+      const double r = signedSampsonDistance(F, p1_[i], p2_[i]);
       c += s2_ * std::log1p(r * r / s2_);
     }
     return c;
@@ -87,10 +78,11 @@ class Problem {
     H->setZero();
     g->setZero();
     for (size_t i : used_) {
-      const double r = signedSampson(F0, p1_[i], p2_[i]);
+      const double r = signedSampsonDistance(F0, p1_[i], p2_[i]);
       Vec5 J;
       for (int k = 0; k < 5; ++k) {
-        J(k) = (signedSampson(Fp[k], p1_[i], p2_[i]) - signedSampson(Fm[k], p1_[i], p2_[i])) /
+        J(k) = (signedSampsonDistance(Fp[k], p1_[i], p2_[i]) -
+                signedSampsonDistance(Fm[k], p1_[i], p2_[i])) /
                (2 * kStep);
       }
       const double w = 1.0 / (1.0 + r * r / s2_);

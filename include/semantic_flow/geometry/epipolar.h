@@ -67,6 +67,11 @@ inline double symmetricEpipolarDistance(const Eigen::Matrix3d& F, const Eigen::V
 // First-order geometric error (Sampson distance, in pixels).
 double sampsonDistance(const Eigen::Matrix3d& F, const Eigen::Vector2d& p1,
                        const Eigen::Vector2d& p2);
+// The same with the sign of the algebraic residual x2^T F x1, smooth through zero (what a
+// least-squares refinement differentiates); 0 for a zero F, +inf when F p1 and F^T p2 are not
+// lines.
+double signedSampsonDistance(const Eigen::Matrix3d& F, const Eigen::Vector2d& p1,
+                             const Eigen::Vector2d& p2);
 
 // The epipoles as homogeneous unit vectors: e1 in image 1 (F * e1 = 0, the projection of camera
 // 2's centre) and e2 in image 2 (F^T * e2 = 0), signed so that the last coordinate is >= 0. For
