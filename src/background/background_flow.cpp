@@ -222,7 +222,8 @@ BackgroundGeometry estimateBackgroundGeometry(const cv::Mat& image1, const cv::M
     fo.essential_refine_scale_px /= std::max(fx, fy);
   }
   g.fit = estimateFundamental(g.p1, g.p2, fo, prior_F);
-  if (intrinsics_known) {
+  if (intrinsics_known || (o.essential_with_assumed_intrinsics &&
+                           o.geometry == BackgroundFlowOptions::Geometry::kBestOnMatches)) {
     g.has_essential = true;
     g.essential = estimateEssential(g.p1, g.p2, K, fo);
   }
@@ -613,6 +614,7 @@ BackgroundFlowResult estimateBackgroundFlow(const cv::Mat& image1, const cv::Mat
          << " SIFT matches on its lines; epipole (";
   } else {
     text << "ok: " << (use_e ? "E" : "F")
+         << (use_e && !intrinsics_known ? " (assumed intrinsics)" : "")
          << (r.fit.from_prior && !use_e ? " (prior ranked best)" : "")
          << (r.check_matches > 0 ? checkText(r) : std::string()) << " from "
          << (use_e ? r.essential.num_inliers : r.fit.num_inliers) << "/" << p1.size()

@@ -371,6 +371,26 @@ TEST(BackgroundFlow, SiftOnTheInputResolutionMapsToTheFlowsPixels) {
                sf::Error);
 }
 
+// Without calibrated intrinsics the background still estimates E (with the K it is handed) for
+// kBestOnMatches, where the network matches choose; never for F or E alone without calibration.
+TEST(BackgroundFlow, EssentialWithAssumedIntrinsicsOnlyForTheCheckedChoice) {
+  const Street s(forwardDrive());
+  const cv::Mat a = s.image(false), b = s.image(true);
+  sf::BackgroundFlowOptions o;
+  const sf::BackgroundGeometry best =
+      sf::estimateBackgroundGeometry(a, b, cv::Mat(), s.K, false, o);
+  ASSERT_TRUE(best.has_essential);
+  EXPECT_TRUE(best.essential.ok()) << best.essential.reason;
+  o.essential_with_assumed_intrinsics = false;
+  EXPECT_FALSE(sf::estimateBackgroundGeometry(a, b, cv::Mat(), s.K, false, o).has_essential);
+  o.essential_with_assumed_intrinsics = true;
+  o.geometry = sf::BackgroundFlowOptions::Geometry::kFundamental;
+  EXPECT_FALSE(sf::estimateBackgroundGeometry(a, b, cv::Mat(), s.K, false, o).has_essential);
+  o.geometry = sf::BackgroundFlowOptions::Geometry::kEssential;
+  EXPECT_FALSE(sf::estimateBackgroundGeometry(a, b, cv::Mat(), s.K, false, o).has_essential);
+  EXPECT_TRUE(sf::estimateBackgroundGeometry(a, b, cv::Mat(), s.K, true, o).has_essential);
+}
+
 TEST(BackgroundFlow, BadInputsThrow) {
   const Street s(forwardDrive());
   const sf::FeatureMap f = s.features(false);

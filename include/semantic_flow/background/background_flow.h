@@ -62,6 +62,12 @@ struct BackgroundFlowOptions {
   // fails on other pairs; the dense matches also cover the road (measured in the README).
   enum class Geometry { kFundamental, kEssential, kBestOnMatches };
   Geometry geometry = Geometry::kBestOnMatches;
+  // Without calibrated intrinsics, kBestOnMatches still estimates E, with the K it is given (the
+  // assumed one), and lets the network matches choose between it and F: a K far off makes E fit
+  // them worse and F wins. Validation without calib/ (sf_run --scale 0.5): Fl-all 23.95 % with
+  // F alone, 20.23 with this (19.75 calibrated); with the focal length scaled by 0.7 / 1.4 in
+  // calib/, kBestOnMatches 20.85 / 19.86 against F alone's 24.23.
+  bool essential_with_assumed_intrinsics = true;
   int check_max_matches = 20000;  // check_matches used at most (an even subsample)
   // ---- 2./3. omega labels and SGM
   EpipolarCostOptions cost;  // 8 units per score unit: see epipolar_cost_volume.h
@@ -184,7 +190,8 @@ BackgroundFlowResult estimateBackgroundFlow(const cv::Mat& image1, const cv::Mat
 
 // Step 1 alone: SIFT matches on the background (keypoints of image 1 outside the dilated
 // foreground), F by RANSAC 8-point (prior_F: an extra hypothesis, see estimateFundamental),
-// and E (5-point) when intrinsics_known.
+// and E (5-point) when intrinsics_known, or with the given (assumed) K for kBestOnMatches when
+// essential_with_assumed_intrinsics.
 struct BackgroundGeometry {
   std::vector<cv::Point2f> p1, p2;  // ratio-test SIFT matches
   EpipolarFit fit;
