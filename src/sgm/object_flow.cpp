@@ -185,7 +185,8 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
   // while Nister's 5-point essential matrix is not: with calibrated intrinsics it rescues such
   // objects before they fall back (measured with sf_object_bench on the validation scenes).
   // Only as a rescue: when both fit, the free F's lower median wins the comparison anyway.
-  if (!r.fit.ok() && o.essential_hypothesis && in.intrinsics_known) {
+  if (!r.fit.ok() && o.essential_hypothesis &&
+      (in.intrinsics_known || o.essential_with_assumed_intrinsics)) {
     FundamentalOptions eo = o.fundamental;
     eo.homography_inlier_fraction = 0;  // a plane does not make E degenerate
     const EssentialFit e = estimateEssential(p1, p2, K, eo);

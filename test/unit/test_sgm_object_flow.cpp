@@ -187,9 +187,17 @@ TEST(ObjectFlow, APlanarObjectIsRescuedByTheEssentialMatrixWhenCalibrated) {
   s.a = 0.0;  // the plane Z = d
   const sf::FeatureMap f1 = s.features(false), f2 = s.features(true);
   const sf::FlowField m = s.matches(3, 0.2);
-  const sf::ObjectFlowResult guessed = sf::estimateObjectFlow(f1, f2, s.mask(), m, s.K, 2);
+  // Uncalibrated and without the assumed-intrinsics E: the degenerate F falls back.
+  sf::ObjectFlowOptions calibrated_only;
+  calibrated_only.essential_with_assumed_intrinsics = false;
+  const sf::ObjectFlowResult guessed =
+      sf::estimateObjectFlow(f1, f2, s.mask(), m, s.K, 2, calibrated_only);
   EXPECT_EQ(guessed.status, sf::ObjectFlowStatus::kFallback) << guessed.status_text;
   EXPECT_EQ(guessed.fit.status, sf::FitStatus::Degenerate) << guessed.status_text;
+  // Uncalibrated with it (the default): E with the K handed in (here the right one) rescues it.
+  const sf::ObjectFlowResult assumed = sf::estimateObjectFlow(f1, f2, s.mask(), m, s.K, 2);
+  EXPECT_EQ(assumed.status, sf::ObjectFlowStatus::kOk) << assumed.status_text;
+  EXPECT_TRUE(assumed.essential_F) << assumed.status_text;
   sf::ObjectFlowInputs in;
   in.intrinsics_known = true;
   const sf::ObjectFlowResult r = sf::estimateObjectFlow(f1, f2, s.mask(), m, s.K, 2, {}, in);

@@ -76,6 +76,10 @@ struct ObjectFlowOptions {
   // With calibrated intrinsics (ObjectFlowInputs::intrinsics_known), an object whose 8-point
   // fit failed tries the 5-point essential matrix (estimateEssential) before falling back.
   bool essential_hypothesis = true;
+  // ... and with the assumed intrinsics too when K is not calibrated: the rescued E is still
+  // ranked against the background's F and must pass the same inlier checks. Validation without
+  // calib/ (sf_run --scale 0.5): Fl-fg 25.28 % without, 24.77 with (24.86 calibrated).
+  bool essential_with_assumed_intrinsics = true;
 };
 
 struct ObjectFlowResult {
