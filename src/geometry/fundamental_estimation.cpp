@@ -480,7 +480,7 @@ EssentialFit estimateEssential(const std::vector<cv::Point2f>& p1,
     ro.scale_px = o.essential_refine_scale_px;
     fit.refinement = refineMotion(m.p1, m.p2, K, &fit.R, &fit.t, ro);
     if (fit.refinement.refined) {
-      fit.E = skew(fit.t) * fit.R;
+      fit.E = essentialFromMotion(fit.R, fit.t);
       fit.E /= fit.E.norm();
       scoreAll(fundamentalFromEssential(fit.E, K, K), m, o, &fit);
     }

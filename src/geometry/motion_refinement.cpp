@@ -40,7 +40,7 @@ class Problem {
       : p1_(p1), p2_(p2), Kinv_(K.inverse()), s2_(scale_px * scale_px) {}
 
   Eigen::Matrix3d fundamental(const Motion& m) const {
-    return Kinv_.transpose() * skew(m.t) * m.R * Kinv_;
+    return Kinv_.transpose() * essentialFromMotion(m.R, m.t) * Kinv_;
   }
 
   // The matches within `threshold` of m's epipolar geometry.
