@@ -37,24 +37,30 @@ cv::Mat toGrey(const cv::Mat& image) {
   throw Error("estimateBackgroundFlow: images must be 8-bit grey or BGR");
 }
 
-// SIFT matches with Lowe's ratio test; keypoints of image 1 only where `mask1` != 0.
-void siftMatches(const cv::Mat& g1, const cv::Mat& g2, const cv::Mat& mask1,
-                 const BackgroundFlowOptions& o, std::vector<cv::Point2f>& p1,
-                 std::vector<cv::Point2f>& p2) {
-  cv::Ptr<cv::SIFT> sift = cv::SIFT::create(o.sift_features);
-  std::vector<cv::KeyPoint> k1, k2;
-  cv::Mat d1, d2;
-  sift->detectAndCompute(g1, mask1, k1, d1);
-  sift->detectAndCompute(g2, cv::noArray(), k2, d2);
-  if (k1.size() < 2 || k2.size() < 2) return;
+// SIFT matches with Lowe's ratio test between keypoints of image 1 and of image 2.
+void siftMatches(const SiftKeypoints& k1, const SiftKeypoints& k2, const BackgroundFlowOptions& o,
+                 std::vector<cv::Point2f>& p1, std::vector<cv::Point2f>& p2) {
+  if (k1.keypoints.size() < 2 || k2.keypoints.size() < 2) return;
   cv::BFMatcher matcher(cv::NORM_L2);
   std::vector<std::vector<cv::DMatch>> knn;
-  matcher.knnMatch(d1, d2, knn, 2);
+  matcher.knnMatch(k1.descriptors, k2.descriptors, knn, 2);
   for (const auto& m : knn) {
     if (m.size() < 2 || m[0].distance > o.sift_ratio * m[1].distance) continue;
-    p1.push_back(k1[m[0].queryIdx].pt);
-    p2.push_back(k2[m[0].trainIdx].pt);
+    p1.push_back(k1.keypoints[m[0].queryIdx].pt);
+    p2.push_back(k2.keypoints[m[0].trainIdx].pt);
   }
+}
+
+// A cached image's keypoints, checked against the image SIFT runs on and the options.
+const SiftKeypoints& checkedCache(const SiftKeypoints* keys, const cv::Mat& image,
+                                  const BackgroundFlowOptions& o) {
+  if (keys->image_size != image.size() || keys->max_features != o.sift_features ||
+      keys->descriptors.rows != static_cast<int>(keys->keypoints.size())) {
+    throw Error(
+        "estimateBackgroundGeometry: the cached SIFT keypoints were found on another image size "
+        "or with another sift_features");
+  }
+  return *keys;
 }
 
 // Labels uniform in g = omega / (1 - omega) (see the header): `gs` are the inliers' g, `deltas`
@@ -167,11 +173,47 @@ bool fitLine(const std::vector<double>& d, const std::vector<double>& w, double 
 
 }  // namespace
 
+SiftKeypoints detectSift(const cv::Mat& image, int max_features) {
+  if (image.empty()) throw Error("detectSift: empty image");
+  if (max_features < 0) throw Error("detectSift: max_features must be >= 0");
+  SiftKeypoints k;
+  k.image_size = image.size();
+  k.max_features = max_features;
+  cv::SIFT::create(max_features)
+      ->detectAndCompute(toGrey(image), cv::noArray(), k.keypoints, k.descriptors);
+  return k;
+}
+
+SiftKeypoints selectByMask(const SiftKeypoints& keys, const cv::Mat& mask) {
+  if (mask.type() != CV_8UC1 || mask.size() != keys.image_size) {
+    throw Error("selectByMask: the mask must be CV_8U of the keypoints' image size");
+  }
+  SiftKeypoints out;
+  out.image_size = keys.image_size;
+  out.max_features = keys.max_features;
+  std::vector<int> rows;
+  for (size_t i = 0; i < keys.keypoints.size(); ++i) {
+    const cv::Point2f& pt = keys.keypoints[i].pt;
+    const int x = std::clamp(static_cast<int>(pt.x + 0.5f), 0, mask.cols - 1);
+    const int y = std::clamp(static_cast<int>(pt.y + 0.5f), 0, mask.rows - 1);
+    if (!mask.at<uchar>(y, x)) continue;
+    out.keypoints.push_back(keys.keypoints[i]);
+    rows.push_back(static_cast<int>(i));
+  }
+  out.descriptors.create(static_cast<int>(rows.size()), keys.descriptors.cols,
+                         keys.descriptors.type());
+  for (size_t i = 0; i < rows.size(); ++i) {
+    keys.descriptors.row(rows[i]).copyTo(out.descriptors.row(static_cast<int>(i)));
+  }
+  return out;
+}
+
 BackgroundGeometry estimateBackgroundGeometry(const cv::Mat& image1, const cv::Mat& image2,
                                               const cv::Mat& foreground, const Eigen::Matrix3d& K,
                                               bool intrinsics_known, const BackgroundFlowOptions& o,
                                               const Eigen::Matrix3d* prior_F,
-                                              const SiftSource* sift_source) {
+                                              const SiftSource* sift_source,
+                                              const SiftCache* sift_cache) {
   const auto t0 = Clock::now();
   if (image1.empty() || image2.size() != image1.size()) {
     throw Error("estimateBackgroundGeometry: the two images must be non-empty and of one size");
@@ -203,7 +245,13 @@ BackgroundGeometry estimateBackgroundGeometry(const cv::Mat& image1, const cv::M
     sift_mask.setTo(0, grown);
   }
   BackgroundGeometry g;
-  siftMatches(g1, g2, sift_mask, o, g.p1, g.p2);
+  if (sift_cache && sift_cache->image1 && sift_cache->image2) {
+    siftMatches(selectByMask(checkedCache(sift_cache->image1, g1, o), sift_mask),
+                checkedCache(sift_cache->image2, g2, o), o, g.p1, g.p2);
+  } else {
+    siftMatches(selectByMask(detectSift(g1, o.sift_features), sift_mask),
+                detectSift(g2, o.sift_features), o, g.p1, g.p2);
+  }
   if (hires) {
     for (auto* pts : {&g.p1, &g.p2})
       for (cv::Point2f& p : *pts) {
@@ -413,13 +461,12 @@ std::string checkText(const BackgroundFlowResult& r) {
 
 }  // namespace
 
-BackgroundFlowResult estimateBackgroundFlow(const cv::Mat& image1, const cv::Mat& image2,
-                                            const FeatureMap& f1, const FeatureMap& f2,
-                                            const cv::Mat& foreground, const Eigen::Matrix3d& K,
-                                            bool intrinsics_known, const BackgroundFlowOptions& o,
-                                            const Eigen::Matrix3d* prior_F,
-                                            const SiftSource* sift_source,
-                                            const FlowField* check_matches) {
+BackgroundFlowResult estimateBackgroundFlow(
+    const cv::Mat& image1, const cv::Mat& image2, const FeatureMap& f1, const FeatureMap& f2,
+    const cv::Mat& foreground, const Eigen::Matrix3d& K, bool intrinsics_known,
+    const BackgroundFlowOptions& o, const Eigen::Matrix3d* prior_F, const SiftSource* sift_source,
+    const FlowField* check_matches, const SiftCache* sift_cache,
+    const std::function<void(const Eigen::Matrix3d&)>& on_geometry) {
   const cv::Size size = image1.size();
   if (check_matches && check_matches->size() != size) {
     throw Error("estimateBackgroundFlow: check_matches must have the image's size");
@@ -456,8 +503,9 @@ BackgroundFlowResult estimateBackgroundFlow(const cv::Mat& image1, const cv::Mat
 
   // ---- 1. SIFT on the background, F (and E)
   const bool have_prior = prior_F && prior_F->allFinite() && prior_F->norm() > 0;
-  BackgroundGeometry geo = estimateBackgroundGeometry(g1, g2, foreground, K, intrinsics_known, o,
-                                                      have_prior ? prior_F : nullptr, sift_source);
+  BackgroundGeometry geo =
+      estimateBackgroundGeometry(g1, g2, foreground, K, intrinsics_known, o,
+                                 have_prior ? prior_F : nullptr, sift_source, sift_cache);
   const std::vector<cv::Point2f>& p1 = geo.p1;
   const std::vector<cv::Point2f>& p2 = geo.p2;
   r.sift_matches = static_cast<int>(p1.size());
@@ -559,6 +607,7 @@ BackgroundFlowResult estimateBackgroundFlow(const cv::Mat& image1, const cv::Mat
   const std::vector<float> steps =
       omegaSteps(g_fwd, sampleValues(r.delta, background, 4), o, &r.reference_delta);
   for (float g : steps) r.omega_labels.push_back(g / (1 + g));
+  if (on_geometry) on_geometry(r.F_used);
 
   // ---- 3. SGM over omega, forward and backward, LR check
   const cv::Rect roi = cv::boundingRect(background);

@@ -1,11 +1,15 @@
 #include "semantic_flow/pipeline/flow_pipeline.h"
 
 #include <algorithm>
+#include <atomic>
 #include <chrono>
 #include <cmath>
 #include <exception>
+#include <functional>
+#include <future>
 #include <map>
 #include <set>
+#include <thread>
 
 #include <opencv2/core/utility.hpp>
 #include <opencv2/imgproc.hpp>
@@ -26,6 +30,39 @@ constexpr int kMinPlanePixels = 50;
 using Clock = std::chrono::steady_clock;
 double since(Clock::time_point t0) {
   return std::chrono::duration<double>(Clock::now() - t0).count();
+}
+
+// Runs independent jobs on the calling thread and one more (taking them in order), and rethrows
+// the first job's error once all have finished. The network's forward pass runs on one thread
+// here (torch's default on this kind of machine, and two oneDNN threads on one convolution were
+// slower than one), so a frame's features, its shrunk copies and its SIFT keypoints are spread
+// over the cores as whole jobs instead.
+void runConcurrently(const std::vector<std::function<void()>>& jobs) {
+  std::atomic<size_t> next{0};
+  std::vector<std::exception_ptr> errors(jobs.size());
+  const auto work = [&]() {
+    for (size_t i = next++; i < jobs.size(); i = next++) {
+      try {
+        jobs[i]();
+      } catch (...) {
+        errors[i] = std::current_exception();
+      }
+    }
+  };
+  if (jobs.size() > 1 && std::thread::hardware_concurrency() > 1) {
+    std::thread helper(work);
+    work();
+    helper.join();
+  } else {
+    work();
+  }
+  for (const std::exception_ptr& e : errors) {
+    if (e) std::rethrow_exception(e);
+  }
+}
+
+bool hasInstances(const cv::Mat& instances) {
+  return !instances.empty() && cv::countNonZero(instances) > 0;
 }
 
 cv::Mat toBgr8(const cv::Mat& image) {
@@ -171,11 +208,18 @@ struct FlowPipeline::Frame {
   Eigen::Matrix3d K;  // at the processing scale
   bool intrinsics_known = false;
   FeatureMap features;
-  // Features of the copies shrunk by each of options.object_scales, computed the first time a
-  // pair with objects needs them and kept with the frame: in push() a frame is the second of
-  // one pair and the first of the next, so each frame's copies are computed once. Mutable:
-  // a cache of a const frame; run() is never called concurrently on one pipeline.
+  // Features of the copies shrunk by each of options.object_scales, computed with the frame when
+  // it or the frame before it has instances, else the first time a pair with objects needs them,
+  // and kept with the frame: in push() a frame is the second of one pair and the first of the
+  // next, so each frame's copies are computed once. Mutable: a cache of a const frame; run() is
+  // never called concurrently on one pipeline.
   mutable std::vector<FeatureMap> shrunk;
+  // SIFT of the image the background's SIFT runs on (`input` when it is set and the options say
+  // so, else `image`), found once per frame beside its features.
+  SiftKeypoints sift;
+  const cv::Mat& siftImage(const PipelineOptions& o) const {
+    return o.sift_at_input_resolution && !input.empty() ? input : image;
+  }
 };
 
 const char* toString(FlowSource s) {
@@ -245,11 +289,10 @@ FeatureMap FlowPipeline::computeFeatures(const cv::Mat& bgr) const {
                                                     : extractor_->compute(bgr);
 }
 
-std::shared_ptr<const FlowPipeline::Frame> FlowPipeline::prepare(const cv::Mat& image,
-                                                                 const cv::Mat& instances,
-                                                                 const Eigen::Matrix3d& K,
-                                                                 bool intrinsics_known,
-                                                                 double* feature_seconds) const {
+std::shared_ptr<FlowPipeline::Frame> FlowPipeline::makeFrame(const cv::Mat& image,
+                                                             const cv::Mat& instances,
+                                                             const Eigen::Matrix3d& K,
+                                                             bool intrinsics_known) const {
   if (image.empty()) throw Error("FlowPipeline: empty image");
   auto f = std::make_shared<Frame>();
   f->input_size = image.size();
@@ -280,31 +323,58 @@ std::shared_ptr<const FlowPipeline::Frame> FlowPipeline::prepare(const cv::Mat& 
   f->K.row(1) *= s;
   // Pixel centres: x_s = s * x + (s - 1) / 2 for area resampling; the half-pixel shift is far
   // below the matching precision and the inverse mapping below ignores it consistently.
-  const auto t0 = Clock::now();
-  f->features = computeFeatures(f->image);
-  if (feature_seconds) *feature_seconds += since(t0);
   return f;
+}
+
+double FlowPipeline::computeFrames(const std::vector<Frame*>& frames, bool shrunk) const {
+  const auto t0 = Clock::now();
+  // Largest first, so that the two threads finish together: the frames' features, their SIFT,
+  // then the shrunk copies from the largest.
+  std::vector<std::function<void()>> jobs;
+  for (Frame* f : frames) jobs.push_back([this, f] { f->features = computeFeatures(f->image); });
+  for (Frame* f : frames) {
+    jobs.push_back([this, f] {
+      f->sift = detectSift(f->siftImage(options_), options_.background.sift_features);
+    });
+  }
+  if (shrunk) {
+    for (Frame* f : frames) f->shrunk.resize(options_.object_scales.size());
+    for (size_t k = 0; k < options_.object_scales.size(); ++k) {
+      for (Frame* f : frames) {
+        jobs.push_back([this, f, k] {
+          const double factor = options_.object_scales[k];
+          cv::Mat small;
+          cv::resize(f->image, small, cv::Size(), 1.0 / factor, 1.0 / factor, cv::INTER_AREA);
+          f->shrunk[k] = computeFeatures(small);
+        });
+      }
+    }
+  }
+  runConcurrently(jobs);
+  return since(t0);
 }
 
 PipelineResult FlowPipeline::process(const FramePair& pair) {
   if (pair.image1.size() != pair.image2.size()) {
     throw Error("FlowPipeline: the two images differ in size");
   }
-  double feature_seconds = 0;
-  const auto a =
-      prepare(pair.image1, pair.instances1, pair.K, pair.intrinsics_known, &feature_seconds);
-  const auto b = prepare(pair.image2, cv::Mat(), pair.K, pair.intrinsics_known, &feature_seconds);
+  const auto a = makeFrame(pair.image1, pair.instances1, pair.K, pair.intrinsics_known);
+  const auto b = makeFrame(pair.image2, cv::Mat(), pair.K, pair.intrinsics_known);
+  const double feature_seconds = computeFrames({a.get(), b.get()}, hasInstances(pair.instances1));
   return run(*a, *b, feature_seconds, pair.ego_prior);
 }
 
 std::optional<PipelineResult> FlowPipeline::push(const cv::Mat& image, const cv::Mat& instances,
                                                  const Eigen::Matrix3d& K, bool intrinsics_known,
                                                  const std::optional<RigidMotion>& ego_prior) {
-  double feature_seconds = 0;
-  auto frame = prepare(image, instances, K, intrinsics_known, &feature_seconds);
+  const auto frame = makeFrame(image, instances, K, intrinsics_known);
   std::shared_ptr<const Frame> prev = previous_;
+  const bool paired = prev && prev->input_size == frame->input_size;
+  // Shrunk copies are needed as the second image of a pair with objects and as the first.
+  const bool shrunk = hasInstances(frame->instances) || (paired && hasInstances(prev->instances));
+  const double feature_seconds = computeFrames({frame.get()}, shrunk);
   previous_ = frame;
-  if (!prev || prev->input_size != frame->input_size) return std::nullopt;
+  if (!paired) return std::nullopt;
   return run(*prev, *frame, feature_seconds, ego_prior);
 }
 
@@ -355,6 +425,55 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
       selectConfidentFraction(aggregated, confidence, options_.confident_fraction);
   out.seconds.matching = since(t0);
 
+  // Features of shrunk copies of both frames for the scale-adaptive object costs (usually
+  // computed with the frames already).
+  ObjectFlowInputs object_inputs;
+  object_inputs.intrinsics_known = a.intrinsics_known;
+  if (!ids.empty() && !options_.object_scales.empty()) {
+    const auto tf = Clock::now();
+    for (const Frame* frame : {&a, &b}) {
+      if (frame->shrunk.size() == options_.object_scales.size()) continue;  // cached
+      frame->shrunk.clear();
+      for (double f : options_.object_scales) {
+        cv::Mat small;
+        cv::resize(frame->image, small, cv::Size(), 1.0 / f, 1.0 / f, cv::INTER_AREA);
+        frame->shrunk.push_back(computeFeatures(small));
+      }
+    }
+    for (size_t k = 0; k < options_.object_scales.size(); ++k) {
+      object_inputs.levels1.push_back({options_.object_scales[k], &a.shrunk[k]});
+      object_inputs.levels2.push_back({options_.object_scales[k], &b.shrunk[k]});
+    }
+    out.seconds.features += since(tf);
+  }
+
+  // 4. Objects (the background's F, at the processing scale, is one of their hypotheses), each
+  // with its slanted planes when it has enough pixels after the left-right check. They need only
+  // the background's geometry, so they run beside its SGM, extrapolation and planes (step 3).
+  std::vector<ObjectFlowResult> results;
+  std::vector<FlowField> object_planes(ids.size());
+  // background_F: zero without a background geometry.
+  const auto run_objects = [&](const Eigen::Matrix3d& background_F) {
+    const auto t = Clock::now();
+    ObjectFlowInputs inputs = object_inputs;
+    inputs.background_F = background_F;
+    results = estimateObjects(a.features, b.features, masks, ids, confident.matches, a.K,
+                              object_opts, inputs);
+    for (size_t i = 0; i < ids.size(); ++i) {
+      const ObjectFlowResult& r = results[i];
+      if (options_.object_planes && !r.kept_labels.empty() && r.lr_kept >= kMinPlanePixels) {
+        object_planes[i] = slantedPlaneFlow(a.image, r.search, r.kept_labels, r.depth_sign,
+                                            options_.background.planes);
+      }
+    }
+    out.seconds.objects = since(t);
+  };
+  // Declared after everything run_objects refers to: its destructor waits for the job.
+  std::future<void> objects_job;
+  const auto start_objects = [&](const Eigen::Matrix3d& F) {
+    if (!ids.empty()) objects_job = std::async(std::launch::async, run_objects, F);
+  };
+
   // 3. Background.
   t0 = Clock::now();
   // The prior's F at the processing scale (a.K is scaled); zero without translation.
@@ -363,14 +482,26 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
                                       : Eigen::Matrix3d::Zero();
   // At a reduced scale SIFT still looks at the input resolution (background_flow.h).
   const SiftSource sift_input{a.input, b.input};
+  // The frames' own SIFT when it was found on the image and with the settings used now.
+  const auto cached = [&](const Frame& f) {
+    return f.sift.image_size == f.siftImage(options_).size() &&
+           f.sift.max_features == background_opts.sift_features;
+  };
+  const SiftCache sift_cache{&a.sift, &b.sift};
   const BackgroundFlowResult bg = estimateBackgroundFlow(
       a.image, b.image, a.features, b.features, foreground, a.K, a.intrinsics_known,
       background_opts, &prior_F,
       options_.sift_at_input_resolution && !a.input.empty() ? &sift_input : nullptr,
-      &confident.matches);
+      &confident.matches, cached(a) && cached(b) ? &sift_cache : nullptr, start_objects);
   out.seconds.background = since(t0);
   out.seconds.background_parts = bg.seconds;
   out.ego_prior = bg.prior_use;
+  // Without a background geometry (failed, degenerate) the objects run now, on their own F.
+  if (objects_job.valid()) {
+    objects_job.get();
+  } else if (!ids.empty()) {
+    run_objects(Eigen::Matrix3d::Zero());
+  }
 
   FlowField flow(cv::Mat(size, CV_32FC2, cv::Scalar(0, 0)), cv::Mat::zeros(size, CV_8U));
   cv::Mat source = cv::Mat::zeros(size, CV_8U);
@@ -399,33 +530,9 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
   fillEpipole(bg_rep.F, bg_rep);
   out.objects.push_back(bg_rep);
 
-  // 4. Objects (the background's F, at the processing scale, is one of their hypotheses).
+  // The objects' flow over the background's.
   t0 = Clock::now();
-  ObjectFlowInputs object_inputs;
-  if (bg.status == BackgroundStatus::kOk) object_inputs.background_F = bg.F_used;
-  object_inputs.intrinsics_known = a.intrinsics_known;
-  // Features of shrunk copies of both frames for the scale-adaptive object costs.
-  if (!ids.empty() && !options_.object_scales.empty()) {
-    const auto tf = Clock::now();
-    for (const Frame* frame : {&a, &b}) {
-      if (frame->shrunk.size() == options_.object_scales.size()) continue;  // cached
-      frame->shrunk.clear();
-      for (double f : options_.object_scales) {
-        cv::Mat small;
-        cv::resize(frame->image, small, cv::Size(), 1.0 / f, 1.0 / f, cv::INTER_AREA);
-        frame->shrunk.push_back(computeFeatures(small));
-      }
-    }
-    for (size_t k = 0; k < options_.object_scales.size(); ++k) {
-      object_inputs.levels1.push_back({options_.object_scales[k], &a.shrunk[k]});
-      object_inputs.levels2.push_back({options_.object_scales[k], &b.shrunk[k]});
-    }
-    out.seconds.features += since(tf);
-    t0 = Clock::now();  // the objects' seconds leave the feature time out
-  }
   FlowField semi_dense(cv::Mat(size, CV_32FC2, cv::Scalar(0, 0)), cv::Mat::zeros(size, CV_8U));
-  const std::vector<ObjectFlowResult> results = estimateObjects(
-      a.features, b.features, masks, ids, confident.matches, a.K, object_opts, object_inputs);
   for (size_t i = 0; i < ids.size(); ++i) {
     const ObjectFlowResult& r = results[i];
     const uchar src =
@@ -449,10 +556,9 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
     rep.seconds = r.seconds;
     fillEpipole(rep.F, rep);
     out.objects.push_back(rep);
-    if (options_.object_planes && !r.kept_labels.empty() && r.lr_kept >= kMinPlanePixels) {
+    if (!object_planes[i].empty()) {
       // The slanted planes cover the object; what they leave is filled below.
-      const FlowField dense = slantedPlaneFlow(a.image, r.search, r.kept_labels, r.depth_sign,
-                                               options_.background.planes);
+      const FlowField& dense = object_planes[i];
       const cv::Mat covered = dense.valid & masks[i];
       const cv::Mat filled = covered & ~own;
       dense.flow.copyTo(flow.flow, covered);
@@ -463,7 +569,7 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
       interpolateInside(a.image, masks[i], r.flow, options_.interpolation.epic, flow, source);
     }
   }
-  out.seconds.objects = since(t0);
+  out.seconds.objects += since(t0);
 
   // 5. Whatever is still missing (background holes, objects without enough matches): a global
   // EpicFlow fill from every pixel that has flow, then one variational step over the image.

@@ -4,6 +4,8 @@
 #include <cmath>
 #include <random>
 
+#include <opencv2/imgproc.hpp>
+
 #include "semantic_flow/background/background_flow.h"
 #include "semantic_flow/error.h"
 #include "semantic_flow/geometry/epipolar.h"
@@ -369,6 +371,94 @@ TEST(BackgroundFlow, SiftOnTheInputResolutionMapsToTheFlowsPixels) {
   EXPECT_THROW(sf::estimateBackgroundGeometry(lo.image(false), lo.image(true), cv::Mat(), lo.K,
                                               true, {}, nullptr, &small),
                sf::Error);
+}
+
+// A frame's SIFT found once on the whole image and filtered by the mask afterwards gives the
+// matches (and so the geometry) that a detection with the mask gives: cv::SIFT keeps its best
+// keypoints before it applies a mask.
+TEST(BackgroundFlow, CachedSiftGivesWhatAMaskedDetectionGives) {
+  const Street s(forwardDrive());
+  cv::Mat foreground = cv::Mat::zeros(s.size, CV_8U);
+  foreground(cv::Rect(120, 30, 60, 50)).setTo(255);
+  const sf::BackgroundFlowOptions o;
+  const cv::Mat im1 = s.image(false), im2 = s.image(true);
+  const sf::SiftKeypoints k1 = sf::detectSift(im1, o.sift_features);
+  const sf::SiftKeypoints k2 = sf::detectSift(im2, o.sift_features);
+  const sf::SiftCache cache{&k1, &k2};
+  const sf::BackgroundGeometry fresh =
+      sf::estimateBackgroundGeometry(im1, im2, foreground, s.K, true, o);
+  const sf::BackgroundGeometry cached =
+      sf::estimateBackgroundGeometry(im1, im2, foreground, s.K, true, o, nullptr, nullptr, &cache);
+  ASSERT_GT(fresh.p1.size(), 50u);
+  ASSERT_EQ(cached.p1.size(), fresh.p1.size());
+  for (size_t i = 0; i < fresh.p1.size(); ++i) {
+    EXPECT_EQ(cached.p1[i], fresh.p1[i]);
+    EXPECT_EQ(cached.p2[i], fresh.p2[i]);
+  }
+  EXPECT_EQ((cached.fit.F - fresh.fit.F).norm(), 0.0);
+  // Keypoints found with other settings, or on another image, are refused.
+  const sf::SiftKeypoints other = sf::detectSift(im1, o.sift_features / 2);
+  const sf::SiftCache stale{&other, &k2};
+  EXPECT_THROW(
+      sf::estimateBackgroundGeometry(im1, im2, foreground, s.K, true, o, nullptr, nullptr, &stale),
+      sf::Error);
+  cv::Mat big;
+  cv::resize(im1, big, cv::Size(), 2, 2);
+  const sf::SiftKeypoints wrong_image = sf::detectSift(big, o.sift_features);
+  const sf::SiftCache wrong{&wrong_image, &k2};
+  EXPECT_THROW(
+      sf::estimateBackgroundGeometry(im1, im2, foreground, s.K, true, o, nullptr, nullptr, &wrong),
+      sf::Error);
+}
+
+// selectByMask keeps a keypoint where the mask is set at its rounded position, with its
+// descriptor row.
+TEST(BackgroundFlow, SelectByMaskKeepsTheKeypointsOnTheMask) {
+  sf::SiftKeypoints k;
+  k.image_size = cv::Size(10, 8);
+  k.max_features = 7;
+  for (const cv::Point2f p : {cv::Point2f(2.4f, 3.0f), cv::Point2f(2.6f, 3.0f),
+                              cv::Point2f(9.7f, 7.6f), cv::Point2f(0.f, 0.f)}) {
+    k.keypoints.emplace_back(p, 1.f);
+  }
+  k.descriptors = (cv::Mat_<float>(4, 2) << 0, 1, 10, 11, 20, 21, 30, 31);
+  cv::Mat mask = cv::Mat::zeros(k.image_size, CV_8U);
+  mask.at<uchar>(3, 3) = 255;  // (2.6, 3) rounds here, (2.4, 3) to (2, 3)
+  mask.at<uchar>(7, 9) = 255;  // (9.7, 7.6) rounds outside the image: clamped to the last pixel
+  const sf::SiftKeypoints kept = sf::selectByMask(k, mask);
+  ASSERT_EQ(kept.keypoints.size(), 2u);
+  EXPECT_EQ(kept.keypoints[0].pt, cv::Point2f(2.6f, 3.0f));
+  EXPECT_EQ(kept.keypoints[1].pt, cv::Point2f(9.7f, 7.6f));
+  EXPECT_EQ(kept.descriptors.at<float>(0, 0), 10.f);
+  EXPECT_EQ(kept.descriptors.at<float>(1, 1), 21.f);
+  EXPECT_EQ(kept.max_features, 7);
+  EXPECT_THROW(sf::selectByMask(k, cv::Mat::zeros(4, 4, CV_8U)), sf::Error);
+}
+
+// The geometry hook is called once, with the F the dense stages then use, when the stage ends
+// ok; never when it degenerates.
+TEST(BackgroundFlow, TheGeometryHookSeesTheFinalF) {
+  const Street s(forwardDrive());
+  int calls = 0;
+  Eigen::Matrix3d seen = Eigen::Matrix3d::Zero();
+  const auto hook = [&](const Eigen::Matrix3d& F) {
+    ++calls;
+    seen = F;
+  };
+  const sf::BackgroundFlowResult r = sf::estimateBackgroundFlow(
+      s.image(false), s.image(true), s.features(false), s.features(true), cv::Mat(), s.K, true, {},
+      nullptr, nullptr, nullptr, nullptr, hook);
+  ASSERT_EQ(r.status, sf::BackgroundStatus::kOk) << r.status_text;
+  EXPECT_EQ(calls, 1);
+  EXPECT_EQ((seen - r.F_used).norm(), 0.0);
+  const Street turn(
+      sf::RigidMotion(sf::rotationY(0.02) * sf::rotationX(0.005), Eigen::Vector3d::Zero()));
+  calls = 0;
+  const sf::BackgroundFlowResult d = sf::estimateBackgroundFlow(
+      turn.image(false), turn.image(true), turn.features(false), turn.features(true), cv::Mat(),
+      turn.K, false, {}, nullptr, nullptr, nullptr, nullptr, hook);
+  ASSERT_EQ(d.status, sf::BackgroundStatus::kDegenerate) << d.status_text;
+  EXPECT_EQ(calls, 0);
 }
 
 // Without calibrated intrinsics the background still estimates E (with the K it is handed) for

@@ -84,6 +84,30 @@ TEST(FlowPipeline, StreamingReusesAFramesShrunkFeaturesExactly) {
   EXPECT_EQ(last->objects.size(), fresh.objects.size());
 }
 
+// A frame's SIFT is found with the frame; when the SIFT settings change in between, the old
+// frame's keypoints are not reused (the pair gives what a fresh pipeline with the new settings
+// gives), and the stages that run on two threads give the same flow every time.
+TEST(FlowPipeline, ChangedSiftSettingsDoNotReuseAFramesKeypoints) {
+  const sf::SyntheticPair p = sf::generatePair(8, 0, cv::Size(320, 96));
+  sf::PipelineOptions o = censusOptions();
+  sf::FlowPipeline streaming(o);
+  EXPECT_FALSE(streaming.push(p.image1, p.instance, p.K, true).has_value());
+  o.background.sift_features = 60;
+  streaming.setOptions(o);
+  const auto r = streaming.push(p.image2, cv::Mat(), p.K, true);
+  ASSERT_TRUE(r.has_value());
+  sf::FlowPipeline fresh(o), again(o);
+  const sf::PipelineResult a = fresh.process(toInput(p));
+  const sf::PipelineResult b = again.process(toInput(p));
+  EXPECT_EQ(cv::norm(r->flow.flow, a.flow.flow, cv::NORM_INF), 0.0);
+  EXPECT_EQ(cv::norm(a.flow.flow, b.flow.flow, cv::NORM_INF), 0.0);
+  ASSERT_EQ(a.objects.size(), b.objects.size());
+  for (size_t i = 0; i < a.objects.size(); ++i) EXPECT_EQ(a.objects[i].F, b.objects[i].F);
+  // With 8000 keypoints the background found other matches than with 60.
+  sf::FlowPipeline many(censusOptions());
+  EXPECT_NE(many.process(toInput(p)).objects[0].matches, a.objects[0].matches);
+}
+
 TEST(FlowPipeline, IdenticalFramesGiveZeroFlow) {
   const sf::SyntheticPair p = sf::generatePair(7, 0, cv::Size(320, 96));
   sf::FramePair in = toInput(p);

@@ -28,6 +28,7 @@
 // the depth; the omega maps stay NaN. An epipole at infinity (sideways motion) has no vz-ratio:
 // kFailed with that reason (the per-object stage's disparity search covers that case).
 #include <cmath>
+#include <functional>
 #include <string>
 #include <vector>
 
@@ -168,6 +169,30 @@ struct SiftSource {
   cv::Mat image1, image2;
 };
 
+// One image's SIFT keypoints and descriptors, found on the whole image (no mask), so that a
+// frame's keypoints serve both of its pairs (as the second image of one and the first of the
+// next) and can be found beside other work. cv::SIFT keeps its best `max_features` before it
+// applies a detection mask, so filtering these by the mask afterwards (selectByMask) gives what
+// a masked detection would have.
+struct SiftKeypoints {
+  std::vector<cv::KeyPoint> keypoints;
+  cv::Mat descriptors;  // CV_32F, one row per keypoint
+  cv::Size image_size;  // of the image they were found on
+  int max_features = 0;
+};
+// SIFT on an 8-bit grey or BGR image with at most max_features keypoints (0 = all).
+SiftKeypoints detectSift(const cv::Mat& image, int max_features);
+// The keypoints (and their descriptor rows) at whose rounded position `mask` (CV_8U, the
+// keypoints' image size) is non-zero -- cv::KeyPointsFilter::runByPixelsMask's rule.
+SiftKeypoints selectByMask(const SiftKeypoints& keys, const cv::Mat& mask);
+
+// Precomputed SIFT of both images (on the images SIFT would run on: SiftSource's when given,
+// else the flow's); they must have been found with BackgroundFlowOptions::sift_features.
+struct SiftCache {
+  const SiftKeypoints* image1 = nullptr;
+  const SiftKeypoints* image2 = nullptr;
+};
+
 // image1/2: 8-bit grey or BGR, same size. features1/2: full-image FeatureMaps of that size.
 // foreground: CV_8U (!= 0 = some instance), image-sized, or empty. K: intrinsics (the camera's
 // when intrinsics_known, else e.g. assumedIntrinsics(size): only the de-rotation uses it then).
@@ -177,14 +202,17 @@ struct SiftSource {
 // check_matches (optional, image-sized): independent matches (valid pixels; foreground ones are
 // ignored) that choose between F and E with Geometry::kBestOnMatches; without them, or without
 // an E, F is used.
-BackgroundFlowResult estimateBackgroundFlow(const cv::Mat& image1, const cv::Mat& image2,
-                                            const FeatureMap& features1,
-                                            const FeatureMap& features2, const cv::Mat& foreground,
-                                            const Eigen::Matrix3d& K, bool intrinsics_known,
-                                            const BackgroundFlowOptions& options = {},
-                                            const Eigen::Matrix3d* prior_F = nullptr,
-                                            const SiftSource* sift_source = nullptr,
-                                            const FlowField* check_matches = nullptr);
+// sift_cache (optional): the images' SIFT, found beforehand (detectSift).
+// on_geometry (optional): called with F_used once the geometry is final and the stage will end
+// kOk, before the SGM, so that a caller can start work that needs only the background's F (the
+// pipeline's objects) beside the dense stages. Not called when the stage fails or degenerates.
+BackgroundFlowResult estimateBackgroundFlow(
+    const cv::Mat& image1, const cv::Mat& image2, const FeatureMap& features1,
+    const FeatureMap& features2, const cv::Mat& foreground, const Eigen::Matrix3d& K,
+    bool intrinsics_known, const BackgroundFlowOptions& options = {},
+    const Eigen::Matrix3d* prior_F = nullptr, const SiftSource* sift_source = nullptr,
+    const FlowField* check_matches = nullptr, const SiftCache* sift_cache = nullptr,
+    const std::function<void(const Eigen::Matrix3d&)>& on_geometry = {});
 
 // ---- the steps, exposed for tests, the benchmark and other stages
 
@@ -204,7 +232,8 @@ BackgroundGeometry estimateBackgroundGeometry(const cv::Mat& image1, const cv::M
                                               bool intrinsics_known,
                                               const BackgroundFlowOptions& options = {},
                                               const Eigen::Matrix3d* prior_F = nullptr,
-                                              const SiftSource* sift_source = nullptr);
+                                              const SiftSource* sift_source = nullptr,
+                                              const SiftCache* sift_cache = nullptr);
 
 // Flow of omega along the lines of `field`: p' = rotated(p) + disparityFromOmega(delta, omega)
 // * direction(p). NaN omegas (or omega >= 1) give invalid pixels. Throws for an epipole at

@@ -150,9 +150,12 @@ class FlowPipeline {
 
  private:
   struct Frame;
-  std::shared_ptr<const Frame> prepare(const cv::Mat& image, const cv::Mat& instances,
-                                       const Eigen::Matrix3d& K, bool intrinsics_known,
-                                       double* feature_seconds) const;
+  // The frame at the processing scale, without its features (cheap).
+  std::shared_ptr<Frame> makeFrame(const cv::Mat& image, const cv::Mat& instances,
+                                   const Eigen::Matrix3d& K, bool intrinsics_known) const;
+  // Computes the frames' features, SIFT keypoints and (with `shrunk`) the features of their
+  // shrunk copies, the independent jobs spread over two threads; returns the wall seconds.
+  double computeFrames(const std::vector<Frame*>& frames, bool shrunk) const;
   FeatureMap computeFeatures(const cv::Mat& bgr) const;  // the configured descriptor
   PipelineResult run(const Frame& a, const Frame& b, double feature_seconds,
                      const std::optional<RigidMotion>& ego_prior) const;
