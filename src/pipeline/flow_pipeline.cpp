@@ -289,6 +289,12 @@ FeatureMap FlowPipeline::computeFeatures(const cv::Mat& bgr) const {
                                                     : extractor_->compute(bgr);
 }
 
+FeatureMap FlowPipeline::shrunkFeatures(const cv::Mat& bgr, double factor) const {
+  cv::Mat small;
+  cv::resize(bgr, small, cv::Size(), 1.0 / factor, 1.0 / factor, cv::INTER_AREA);
+  return computeFeatures(small);
+}
+
 std::shared_ptr<FlowPipeline::Frame> FlowPipeline::makeFrame(const cv::Mat& image,
                                                              const cv::Mat& instances,
                                                              const Eigen::Matrix3d& K,
@@ -341,12 +347,8 @@ double FlowPipeline::computeFrames(const std::vector<Frame*>& frames, bool shrun
     for (Frame* f : frames) f->shrunk.resize(options_.object_scales.size());
     for (size_t k = 0; k < options_.object_scales.size(); ++k) {
       for (Frame* f : frames) {
-        jobs.push_back([this, f, k] {
-          const double factor = options_.object_scales[k];
-          cv::Mat small;
-          cv::resize(f->image, small, cv::Size(), 1.0 / factor, 1.0 / factor, cv::INTER_AREA);
-          f->shrunk[k] = computeFeatures(small);
-        });
+        jobs.push_back(
+            [this, f, k] { f->shrunk[k] = shrunkFeatures(f->image, options_.object_scales[k]); });
       }
     }
   }
@@ -434,11 +436,8 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
     for (const Frame* frame : {&a, &b}) {
       if (frame->shrunk.size() == options_.object_scales.size()) continue;  // cached
       frame->shrunk.clear();
-      for (double f : options_.object_scales) {
-        cv::Mat small;
-        cv::resize(frame->image, small, cv::Size(), 1.0 / f, 1.0 / f, cv::INTER_AREA);
-        frame->shrunk.push_back(computeFeatures(small));
-      }
+      for (double f : options_.object_scales)
+        frame->shrunk.push_back(shrunkFeatures(frame->image, f));
     }
     for (size_t k = 0; k < options_.object_scales.size(); ++k) {
       object_inputs.levels1.push_back({options_.object_scales[k], &a.shrunk[k]});

@@ -157,6 +157,8 @@ class FlowPipeline {
   // shrunk copies, the independent jobs spread over two threads; returns the wall seconds.
   double computeFrames(const std::vector<Frame*>& frames, bool shrunk) const;
   FeatureMap computeFeatures(const cv::Mat& bgr) const;  // the configured descriptor
+  // computeFeatures of the image shrunk by `factor` (> 1; PipelineOptions::object_scales).
+  FeatureMap shrunkFeatures(const cv::Mat& bgr, double factor) const;
   PipelineResult run(const Frame& a, const Frame& b, double feature_seconds,
                      const std::optional<RigidMotion>& ego_prior) const;
 
