@@ -337,9 +337,11 @@ class SyntheticDrive {
       waitForFlowInto(p_.frames - 1,
                       published_[p_.frames - 1] + ros::WallDuration(p_.flow_timeout));
     }
-    // Flows still waiting for their `objects` message get a moment to complete.
+    // Flows still waiting for their `objects` message, and flows whose `objects` message came
+    // first (the small message on its own connection can overtake the large image), get a
+    // moment to complete.
     const ros::WallTime settle = ros::WallTime::now() + ros::WallDuration(2.0);
-    while (ros::ok() && ros::WallTime::now() < settle && pendingFlows() > 0) {
+    while (ros::ok() && ros::WallTime::now() < settle && (pendingFlows() > 0 || flowsInFlight())) {
       scoreArrived();
       ros::WallDuration(0.05).sleep();
     }
@@ -369,6 +371,7 @@ class SyntheticDrive {
 
   void objectsCb(const ObjectMotionArrayConstPtr& msg) {
     std::lock_guard<std::mutex> lock(mutex_);
+    ++objects_received_;
     into_[msg->header.stamp] = msg->current_stamp;
     const auto j = index_.find(msg->current_stamp);
     if (j != index_.end()) latest_into_ = std::max(latest_into_, j->second);
@@ -378,6 +381,12 @@ class SyntheticDrive {
   size_t pendingFlows() {
     std::lock_guard<std::mutex> lock(mutex_);
     return flows_.size();
+  }
+
+  // More `objects` messages than flows have arrived: a flow is still on its way.
+  bool flowsInFlight() {
+    std::lock_guard<std::mutex> lock(mutex_);
+    return objects_received_ > flows_received_;
   }
 
   // The node that publishes `flow` has subscribed to `image` (and `instances`), our flow and
@@ -700,6 +709,7 @@ class SyntheticDrive {
   std::deque<ReceivedFlow> flows_;       // received, not yet scored
   int latest_into_ = -1;                 // newest frame a flow pointed into
   long flows_received_ = 0;
+  long objects_received_ = 0;
 
   // Main thread only.
   std::vector<bool> scored_;
