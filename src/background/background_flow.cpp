@@ -54,7 +54,7 @@ void siftMatches(const SiftKeypoints& k1, const SiftKeypoints& k2, const Backgro
 // A cached image's keypoints, checked against the image SIFT runs on and the options.
 const SiftKeypoints& checkedCache(const SiftKeypoints* keys, const cv::Mat& image,
                                   const BackgroundFlowOptions& o) {
-  if (keys->image_size != image.size() || keys->max_features != o.sift_features ||
+  if (!keys->foundWith(image.size(), o.sift_features) ||
       keys->descriptors.rows != static_cast<int>(keys->keypoints.size())) {
     throw Error(
         "estimateBackgroundGeometry: the cached SIFT keypoints were found on another image size "

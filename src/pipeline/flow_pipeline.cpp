@@ -483,8 +483,7 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
   const SiftSource sift_input{a.input, b.input};
   // The frames' own SIFT when it was found on the image and with the settings used now.
   const auto cached = [&](const Frame& f) {
-    return f.sift.image_size == f.siftImage(options_).size() &&
-           f.sift.max_features == background_opts.sift_features;
+    return f.sift.foundWith(f.siftImage(options_).size(), background_opts.sift_features);
   };
   const SiftCache sift_cache{&a.sift, &b.sift};
   const BackgroundFlowResult bg = estimateBackgroundFlow(

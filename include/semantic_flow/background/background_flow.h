@@ -179,6 +179,10 @@ struct SiftKeypoints {
   cv::Mat descriptors;  // CV_32F, one row per keypoint
   cv::Size image_size;  // of the image they were found on
   int max_features = 0;
+  // Found on an image of this size with this setting (what a cache must match to be reused).
+  bool foundWith(cv::Size size, int features) const {
+    return image_size == size && max_features == features;
+  }
 };
 // SIFT on an 8-bit grey or BGR image with at most max_features keypoints (0 = all).
 SiftKeypoints detectSift(const cv::Mat& image, int max_features);
