@@ -169,6 +169,15 @@ foreach(src ${SF_UNIT_TESTS})
   set_tests_properties(${name} PROPERTIES TIMEOUT 900)
 endforeach()
 
+# ---------------------------------------------------------------- tool tests (scripts, no ROS)
+# test/tools/<tool>_<what>.sh BIN_DIR runs the command-line tools on a small synthetic clip.
+file(GLOB SF_TOOL_TESTS CONFIGURE_DEPENDS test/tools/*.sh)
+foreach(script ${SF_TOOL_TESTS})
+  get_filename_component(name ${script} NAME_WE)
+  add_test(NAME tool_${name} COMMAND bash ${script} ${CMAKE_BINARY_DIR}/bin)
+  set_tests_properties(tool_${name} PROPERTIES TIMEOUT 600)
+endforeach()
+
 # ---------------------------------------------------------------- ROS layer
 if(SF_WITH_ROS)
   file(GLOB SF_ROS_SOURCES CONFIGURE_DEPENDS src/ros/*.cpp)

@@ -3,12 +3,18 @@
 // OUT/<id>_10_color.png (Middlebury wheel) and OUT/<id>_10.json (per-object F, status, inliers,
 // epipole, per-stage seconds). Masks come from instance/ (or obj_map/) when present, K from
 // calib/ when present (otherwise K is assumed from the image size).
+// With --sequence DIR instead (a KITTI-odometry-style clip: image_2/ or image_0/ frames in name
+// order, optional instance/<frame name> masks and calib.txt), the frames are streamed through the
+// pipeline as the node does (each frame's features computed once) and the flow of frames i -> i+1
+// is written as OUT/<frame i's name>_10.*: the per-frame seconds are then the node's.
+#include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
 #include <iostream>
 #include <string>
+#include <vector>
 
 #include <nlohmann/json.hpp>
 #include <opencv2/imgcodecs.hpp>
@@ -68,19 +74,99 @@ cv::Mat readMasks(const sf::KittiPair& p, const std::string& mode) {
   throw sf::Error("--masks must be instance, obj_map or none (got '" + mode + "')");
 }
 
+// Writes the result of one pair as OUT/<name>_10.{png,json}, <name>_10_color.png and prints its
+// line.
+void writeResult(const sf::PipelineResult& r, const fs::path& out_dir, const std::string& name) {
+  const fs::path out = out_dir / (name + "_10");
+  sf::writeKittiFlow(out.string() + ".png", r.flow);
+  cv::imwrite(out.string() + "_color.png", sf::flowToColor(r.flow));
+  std::ofstream(out.string() + ".json") << reportJson(r).dump(2) << "\n";
+  int ok = 0, fallback = 0;
+  for (size_t i = 1; i < r.objects.size(); ++i) {
+    ok += r.objects[i].status == "ok";
+    fallback += r.objects[i].status == "fallback";
+  }
+  std::printf(
+      "%s  %.2f s (features %.2f, matching %.2f, background %.2f, objects %.2f, "
+      "interpolation %.2f)  background %s  objects %d ok / %d fallback\n",
+      name.c_str(), r.seconds.total, r.seconds.features, r.seconds.matching, r.seconds.background,
+      r.seconds.objects, r.seconds.interpolation, r.objects[0].status.c_str(), ok, fallback);
+  std::fflush(stdout);
+}
+
+// The frames of a clip: image_2/*.png, else image_0/*.png, in name order.
+std::vector<fs::path> sequenceFrames(const fs::path& dir) {
+  for (const char* sub : {"image_2", "image_0"}) {
+    if (!fs::is_directory(dir / sub)) continue;
+    std::vector<fs::path> frames;
+    for (const auto& e : fs::directory_iterator(dir / sub)) {
+      if (e.path().extension() == ".png") frames.push_back(e.path());
+    }
+    std::sort(frames.begin(), frames.end());
+    if (frames.size() < 2) {
+      throw sf::Error("--sequence: " + (dir / sub).string() + " holds fewer than 2 PNG frames");
+    }
+    return frames;
+  }
+  throw sf::Error("--sequence: " + dir.string() + " has no image_2/ or image_0/ folder");
+}
+
+int runSequence(const sf::CliArgs& args, sf::FlowPipeline& pipeline) {
+  const fs::path dir = args.get("sequence");
+  const fs::path out_dir = args.get("output");
+  const std::vector<fs::path> frames = sequenceFrames(dir);
+  const std::string mode = args.get("masks");
+  if (mode != "instance" && mode != "none") {
+    throw sf::Error("--masks must be instance or none with --sequence (got '" + mode + "')");
+  }
+  Eigen::Matrix3d K = Eigen::Matrix3d::Identity();
+  const bool calibrated = fs::exists(dir / "calib.txt");
+  if (calibrated) K = sf::readOdometryP0((dir / "calib.txt").string()).leftCols<3>();
+  fs::create_directories(out_dir);
+  double total = 0;
+  int done = 0;
+  std::string previous;
+  for (const fs::path& f : frames) {
+    const cv::Mat image = cv::imread(f.string(), cv::IMREAD_COLOR);
+    if (image.empty()) throw sf::Error("cannot read frame " + f.string());
+    const fs::path mask = dir / "instance" / f.filename();
+    const cv::Mat instances =
+        mode == "instance" && fs::exists(mask) ? sf::readInstanceMask(mask.string()) : cv::Mat();
+    const auto r = pipeline.push(image, instances, K, calibrated);
+    if (r) {
+      writeResult(*r, out_dir, previous);
+      total += r->seconds.total;
+      ++done;
+    }
+    previous = f.stem().string();
+  }
+  std::printf("sf_run: %d frames streamed, %.2f s per frame -> %s\n", done,
+              done ? total / done : 0.0, out_dir.c_str());
+  return 0;
+}
+
 int run(int argc, char** argv) {
   sf::CliArgs args("sf_run", "semantic_flow on every pair of a KITTI-layout folder");
-  args.option("input", "SET_DIR", "KITTI-layout folder (image_2/<id>_10.png, <id>_11.png)", true)
+  args.option("input", "SET_DIR",
+              "KITTI-layout folder (image_2/<id>_10.png, <id>_11.png); or --sequence")
+      .option("sequence", "DIR",
+              "a clip instead: image_2/ or image_0/ frames in name order, optional "
+              "instance/<frame name> and calib.txt (KITTI odometry P0), streamed as the node "
+              "streams them")
       .option("output", "OUT_DIR", "where the flow PNGs, colour images and JSON reports go", true)
       .option("masks", "instance|obj_map|none", "instance masks to use (when the folder has them)",
               false, "instance");
   sf::addPipelineArguments(args);
   if (!args.parse(argc, argv)) return 0;
+  if (args.has("input") == args.has("sequence")) {
+    throw sf::Error("give exactly one of --input SET_DIR and --sequence DIR");
+  }
   sf::PipelineOptions options = sf::pipelineOptionsFromArguments(args);
+  sf::FlowPipeline pipeline(options);
+  if (args.has("sequence")) return runSequence(args, pipeline);
   const std::string mode = args.get("masks");
   const auto pairs = sf::listKittiPairs(args.get("input"));
   fs::create_directories(args.get("output"));
-  sf::FlowPipeline pipeline(options);
   double total = 0;
   int done = 0;
   for (const auto& p : pairs) {
@@ -95,21 +181,7 @@ int run(int argc, char** argv) {
       in.intrinsics_known = true;
     }
     const sf::PipelineResult r = pipeline.process(in);
-    const fs::path out = fs::path(args.get("output")) / (p.id + "_10");
-    sf::writeKittiFlow(out.string() + ".png", r.flow);
-    cv::imwrite(out.string() + "_color.png", sf::flowToColor(r.flow));
-    std::ofstream(out.string() + ".json") << reportJson(r).dump(2) << "\n";
-    int ok = 0, fallback = 0;
-    for (size_t i = 1; i < r.objects.size(); ++i) {
-      ok += r.objects[i].status == "ok";
-      fallback += r.objects[i].status == "fallback";
-    }
-    std::printf(
-        "%s  %.2f s (features %.2f, matching %.2f, background %.2f, objects %.2f, "
-        "interpolation %.2f)  background %s  objects %d ok / %d fallback\n",
-        p.id.c_str(), r.seconds.total, r.seconds.features, r.seconds.matching, r.seconds.background,
-        r.seconds.objects, r.seconds.interpolation, r.objects[0].status.c_str(), ok, fallback);
-    std::fflush(stdout);
+    writeResult(r, args.get("output"), p.id);
     total += r.seconds.total;
     ++done;
   }

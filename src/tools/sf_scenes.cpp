@@ -122,9 +122,11 @@ int run(int argc, char** argv) {
     {
       std::ofstream calib(seq / "calib.txt");
       const Eigen::Matrix3d& K = drive.K();
-      char buf[256];
+      // KITTI odometry's layout at full double precision, so that the clip's K is the pairs'
+      // (calib/<id>.txt) to the last bit and a streamed run gives the pairs' flow exactly.
+      char buf[512];
       std::snprintf(buf, sizeof(buf),
-                    "P0: %.12e %.12e %.12e 0 %.12e %.12e %.12e 0 %.12e %.12e %.12e 0", K(0, 0),
+                    "P0: %.17e %.17e %.17e 0 %.17e %.17e %.17e 0 %.17e %.17e %.17e 0", K(0, 0),
                     K(0, 1), K(0, 2), K(1, 0), K(1, 1), K(1, 2), K(2, 0), K(2, 1), K(2, 2));
       calib << buf << "\n";
       if (!calib) throw sf::Error("cannot write '" + (seq / "calib.txt").string() + "'");
