@@ -95,6 +95,9 @@ struct ObjectReport {
   double seconds = 0;
 };
 
+// Wall seconds per stage. `features` covers the frames' network features, SIFT keypoints and
+// shrunk copies (computed side by side); `objects` runs beside the background's SGM,
+// extrapolation and planes, so the two overlap and the stages add up to more than `total`.
 struct StageTimings {
   double features = 0, matching = 0, background = 0, objects = 0, interpolation = 0, total = 0;
   BackgroundTimings background_parts;  // the background's steps (within `background`)
