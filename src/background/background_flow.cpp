@@ -6,7 +6,9 @@
 #include <limits>
 #include <sstream>
 
+#include <Eigen/Core>
 #include <opencv2/calib3d.hpp>
+#include <opencv2/core/utility.hpp>
 #include <opencv2/features2d.hpp>
 #include <opencv2/imgproc.hpp>
 
@@ -40,14 +42,9 @@ cv::Mat toGrey(const cv::Mat& image) {
 // SIFT matches with Lowe's ratio test between keypoints of image 1 and of image 2.
 void siftMatches(const SiftKeypoints& k1, const SiftKeypoints& k2, const BackgroundFlowOptions& o,
                  std::vector<cv::Point2f>& p1, std::vector<cv::Point2f>& p2) {
-  if (k1.keypoints.size() < 2 || k2.keypoints.size() < 2) return;
-  cv::BFMatcher matcher(cv::NORM_L2);
-  std::vector<std::vector<cv::DMatch>> knn;
-  matcher.knnMatch(k1.descriptors, k2.descriptors, knn, 2);
-  for (const auto& m : knn) {
-    if (m.size() < 2 || m[0].distance > o.sift_ratio * m[1].distance) continue;
-    p1.push_back(k1.keypoints[m[0].queryIdx].pt);
-    p2.push_back(k2.keypoints[m[0].trainIdx].pt);
+  for (const cv::DMatch& m : ratioTestMatches(k1.descriptors, k2.descriptors, o.sift_ratio)) {
+    p1.push_back(k1.keypoints[m.queryIdx].pt);
+    p2.push_back(k2.keypoints[m.trainIdx].pt);
   }
 }
 
@@ -172,41 +169,6 @@ bool fitLine(const std::vector<double>& d, const std::vector<double>& w, double 
 }
 
 }  // namespace
-
-SiftKeypoints detectSift(const cv::Mat& image, int max_features) {
-  if (image.empty()) throw Error("detectSift: empty image");
-  if (max_features < 0) throw Error("detectSift: max_features must be >= 0");
-  SiftKeypoints k;
-  k.image_size = image.size();
-  k.max_features = max_features;
-  cv::SIFT::create(max_features)
-      ->detectAndCompute(toGrey(image), cv::noArray(), k.keypoints, k.descriptors);
-  return k;
-}
-
-SiftKeypoints selectByMask(const SiftKeypoints& keys, const cv::Mat& mask) {
-  if (mask.type() != CV_8UC1 || mask.size() != keys.image_size) {
-    throw Error("selectByMask: the mask must be CV_8U of the keypoints' image size");
-  }
-  SiftKeypoints out;
-  out.image_size = keys.image_size;
-  out.max_features = keys.max_features;
-  std::vector<int> rows;
-  for (size_t i = 0; i < keys.keypoints.size(); ++i) {
-    const cv::Point2f& pt = keys.keypoints[i].pt;
-    const int x = std::clamp(static_cast<int>(pt.x + 0.5f), 0, mask.cols - 1);
-    const int y = std::clamp(static_cast<int>(pt.y + 0.5f), 0, mask.rows - 1);
-    if (!mask.at<uchar>(y, x)) continue;
-    out.keypoints.push_back(keys.keypoints[i]);
-    rows.push_back(static_cast<int>(i));
-  }
-  out.descriptors.create(static_cast<int>(rows.size()), keys.descriptors.cols,
-                         keys.descriptors.type());
-  for (size_t i = 0; i < rows.size(); ++i) {
-    keys.descriptors.row(rows[i]).copyTo(out.descriptors.row(static_cast<int>(i)));
-  }
-  return out;
-}
 
 BackgroundGeometry estimateBackgroundGeometry(const cv::Mat& image1, const cv::Mat& image2,
                                               const cv::Mat& foreground, const Eigen::Matrix3d& K,

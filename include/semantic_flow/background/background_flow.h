@@ -34,7 +34,9 @@
 
 #include <Eigen/Core>
 #include <opencv2/core.hpp>
+#include <opencv2/features2d.hpp>
 
+#include "semantic_flow/background/sift_matching.h"
 #include "semantic_flow/background/slanted_planes.h"
 #include "semantic_flow/flow_field.h"
 #include "semantic_flow/geometry/epipolar_lines.h"
@@ -168,27 +170,6 @@ struct BackgroundFlowResult {
 struct SiftSource {
   cv::Mat image1, image2;
 };
-
-// One image's SIFT keypoints and descriptors, found on the whole image (no mask), so that a
-// frame's keypoints serve both of its pairs (as the second image of one and the first of the
-// next) and can be found beside other work. cv::SIFT keeps its best `max_features` before it
-// applies a detection mask, so filtering these by the mask afterwards (selectByMask) gives what
-// a masked detection would have.
-struct SiftKeypoints {
-  std::vector<cv::KeyPoint> keypoints;
-  cv::Mat descriptors;  // CV_32F, one row per keypoint
-  cv::Size image_size;  // of the image they were found on
-  int max_features = 0;
-  // Found on an image of this size with this setting (what a cache must match to be reused).
-  bool foundWith(cv::Size size, int features) const {
-    return image_size == size && max_features == features;
-  }
-};
-// SIFT on an 8-bit grey or BGR image with at most max_features keypoints (0 = all).
-SiftKeypoints detectSift(const cv::Mat& image, int max_features);
-// The keypoints (and their descriptor rows) at whose rounded position `mask` (CV_8U, the
-// keypoints' image size) is non-zero -- cv::KeyPointsFilter::runByPixelsMask's rule.
-SiftKeypoints selectByMask(const SiftKeypoints& keys, const cv::Mat& mask);
 
 // Precomputed SIFT of both images (on the images SIFT would run on: SiftSource's when given,
 // else the flow's); they must have been found with BackgroundFlowOptions::sift_features.
