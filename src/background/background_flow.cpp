@@ -29,16 +29,6 @@ double since(Clock::time_point t0) {
   return std::chrono::duration<double>(Clock::now() - t0).count();
 }
 
-cv::Mat toGrey(const cv::Mat& image) {
-  if (image.type() == CV_8UC1) return image;
-  if (image.type() == CV_8UC3) {
-    cv::Mat g;
-    cv::cvtColor(image, g, cv::COLOR_BGR2GRAY);
-    return g;
-  }
-  throw Error("estimateBackgroundFlow: images must be 8-bit grey or BGR");
-}
-
 // SIFT matches with Lowe's ratio test between keypoints of image 1 and of image 2.
 void siftMatches(const SiftKeypoints& k1, const SiftKeypoints& k2, const BackgroundFlowOptions& o,
                  std::vector<cv::Point2f>& p1, std::vector<cv::Point2f>& p2) {

@@ -19,16 +19,6 @@ namespace semantic_flow {
 
 namespace {
 
-cv::Mat grey(const cv::Mat& image) {
-  if (image.type() == CV_8UC1) return image;
-  if (image.type() == CV_8UC3) {
-    cv::Mat g;
-    cv::cvtColor(image, g, cv::COLOR_BGR2GRAY);
-    return g;
-  }
-  throw Error("detectSift: images must be 8-bit grey or BGR");
-}
-
 // True when every value is an integer in [0, 255] (cv::SIFT's descriptors are, stored as float).
 bool integralBytes(const cv::Mat& d) {
   for (int r = 0; r < d.rows; ++r) {
@@ -41,6 +31,16 @@ bool integralBytes(const cv::Mat& d) {
 }
 
 }  // namespace
+
+cv::Mat toGrey(const cv::Mat& image) {
+  if (image.type() == CV_8UC1) return image;
+  if (image.type() == CV_8UC3) {
+    cv::Mat g;
+    cv::cvtColor(image, g, cv::COLOR_BGR2GRAY);
+    return g;
+  }
+  throw Error("the background stage takes 8-bit grey or BGR images");
+}
 
 std::vector<cv::DMatch> ratioTestMatches(const cv::Mat& d1, const cv::Mat& d2, float ratio) {
   if (d1.type() != CV_32F || d2.type() != CV_32F ||
@@ -120,7 +120,7 @@ SiftKeypoints detectSift(const cv::Mat& image, int max_features) {
   k.image_size = image.size();
   k.max_features = max_features;
   cv::SIFT::create(max_features)
-      ->detectAndCompute(grey(image), cv::noArray(), k.keypoints, k.descriptors);
+      ->detectAndCompute(toGrey(image), cv::noArray(), k.keypoints, k.descriptors);
   return k;
 }
 
