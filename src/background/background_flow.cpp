@@ -15,6 +15,7 @@
 #include "semantic_flow/error.h"
 #include "semantic_flow/geometry/epipolar.h"
 #include "semantic_flow/geometry/epipolar_lines.h"
+#include "semantic_flow/image_conversion.h"
 #include "semantic_flow/percentile.h"
 #include "semantic_flow/sgm/bidirectional_sgm.h"
 #include "semantic_flow/sgm/object_flow.h"
@@ -180,8 +181,8 @@ BackgroundGeometry estimateBackgroundGeometry(const cv::Mat& image1, const cv::M
         "estimateBackgroundGeometry: the SIFT images must be of one size, at least the "
         "flow's");
   }
-  const cv::Mat g1 = toGrey(hires ? sift_source->image1 : image1);
-  const cv::Mat g2 = toGrey(hires ? sift_source->image2 : image2);
+  const cv::Mat g1 = toGrey8(hires ? sift_source->image1 : image1);
+  const cv::Mat g2 = toGrey8(hires ? sift_source->image2 : image2);
   // SIFT-image pixels per flow pixel, per axis.
   const double fx = static_cast<double>(g1.cols) / image1.cols;
   const double fy = static_cast<double>(g1.rows) / image1.rows;
@@ -433,7 +434,7 @@ BackgroundFlowResult estimateBackgroundFlow(
   if (!foreground.empty() && (foreground.size() != size || foreground.type() != CV_8UC1)) {
     throw Error("estimateBackgroundFlow: foreground must be an image-sized CV_8U mask");
   }
-  const cv::Mat g1 = toGrey(image1), g2 = toGrey(image2);
+  const cv::Mat g1 = toGrey8(image1), g2 = toGrey8(image2);
   BackgroundFlowResult r;
   const cv::Mat background =
       foreground.empty() ? cv::Mat(size, CV_8U, cv::Scalar(255)) : cv::Mat(foreground == 0);

@@ -14,6 +14,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "semantic_flow/error.h"
+#include "semantic_flow/image_conversion.h"
 
 namespace semantic_flow {
 
@@ -31,16 +32,6 @@ bool integralBytes(const cv::Mat& d) {
 }
 
 }  // namespace
-
-cv::Mat toGrey(const cv::Mat& image) {
-  if (image.type() == CV_8UC1) return image;
-  if (image.type() == CV_8UC3) {
-    cv::Mat g;
-    cv::cvtColor(image, g, cv::COLOR_BGR2GRAY);
-    return g;
-  }
-  throw Error("the background stage takes 8-bit grey or BGR images");
-}
 
 std::vector<cv::DMatch> ratioTestMatches(const cv::Mat& d1, const cv::Mat& d2, float ratio) {
   if (d1.type() != CV_32F || d2.type() != CV_32F ||
@@ -120,7 +111,7 @@ SiftKeypoints detectSift(const cv::Mat& image, int max_features) {
   k.image_size = image.size();
   k.max_features = max_features;
   cv::SIFT::create(max_features)
-      ->detectAndCompute(toGrey(image), cv::noArray(), k.keypoints, k.descriptors);
+      ->detectAndCompute(toGrey8(image), cv::noArray(), k.keypoints, k.descriptors);
   return k;
 }
 

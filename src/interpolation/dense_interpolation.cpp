@@ -10,26 +10,10 @@
 #include <opencv2/ximgproc/sparse_match_interpolator.hpp>
 
 #include "semantic_flow/error.h"
+#include "semantic_flow/image_conversion.h"
 
 namespace semantic_flow {
 namespace {
-
-cv::Mat toBgr(const cv::Mat& image) {
-  if (image.type() == CV_8UC3) return image;
-  if (image.type() == CV_8UC1) {
-    cv::Mat bgr;
-    cv::cvtColor(image, bgr, cv::COLOR_GRAY2BGR);
-    return bgr;
-  }
-  throw Error("densifyFlow: images must be CV_8UC1 or CV_8UC3");
-}
-
-cv::Mat toGrey(const cv::Mat& image) {
-  if (image.type() == CV_8UC1) return image;
-  cv::Mat grey;
-  cv::cvtColor(image, grey, cv::COLOR_BGR2GRAY);
-  return grey;
-}
 
 struct Matches {
   std::vector<cv::Point2f> from, to;
@@ -110,7 +94,7 @@ FlowField densifyFlow(const cv::Mat& image1, const cv::Mat& image2, const FlowFi
     throw Error("densifyFlow: " + std::to_string(m.from.size()) + " matches, at least " +
                 std::to_string(kMinInterpolationMatches) + " needed");
   }
-  const cv::Mat bgr1 = toBgr(image1), bgr2 = toBgr(image2);
+  const cv::Mat bgr1 = toBgr8(image1), bgr2 = toBgr8(image2);
   cv::Mat dense = options.method == InterpolationOptions::Method::kRic
                       ? ricInterpolate(bgr1, bgr2, m, options)
                       : epicInterpolate(bgr1, toSparse(m, sparse.flow.size()), options.epic).flow;
@@ -126,7 +110,7 @@ void refineFlowVariational(const cv::Mat& image1, const cv::Mat& image2, cv::Mat
   auto refine = cv::VariationalRefinement::create();
   refine->setFixedPointIterations(options.fixed_point_iterations);
   refine->setSorIterations(options.sor_iterations);
-  refine->calc(toGrey(image1), toGrey(image2), flow);
+  refine->calc(toGrey8(image1), toGrey8(image2), flow);
 }
 
 }  // namespace semantic_flow

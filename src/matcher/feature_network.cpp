@@ -112,33 +112,6 @@ torch::Tensor FeatureNetworkImpl::forward(
   return x;
 }
 
-cv::Mat toBgr8(const cv::Mat& image) {
-  if (image.empty()) throw Error("feature network: empty image");
-  cv::Mat img8;
-  if (image.depth() == CV_8U) {
-    img8 = image;
-  } else if (image.depth() == CV_16U) {
-    image.convertTo(img8, CV_8U, 1.0 / 257.0);
-  } else {
-    throw Error("feature network: unsupported image depth (need 8 or 16 bit)");
-  }
-  cv::Mat bgr;
-  switch (img8.channels()) {
-    case 1:
-      cv::cvtColor(img8, bgr, cv::COLOR_GRAY2BGR);
-      break;
-    case 3:
-      bgr = img8;
-      break;
-    case 4:
-      cv::cvtColor(img8, bgr, cv::COLOR_BGRA2BGR);
-      break;
-    default:
-      throw Error("feature network: unsupported channel count");
-  }
-  return bgr;
-}
-
 ImageNormalisation ImageNormalisation::of(const cv::Mat& bgr8) {
   cv::Scalar mean, stddev;
   cv::meanStdDev(bgr8.reshape(1), mean, stddev);

@@ -17,6 +17,7 @@
 #include "semantic_flow/error.h"
 #include "semantic_flow/geometry/epipolar.h"
 #include "semantic_flow/geometry/epipolar_lines.h"
+#include "semantic_flow/image_conversion.h"
 #include "semantic_flow/interpolation/epic_interpolation.h"
 #include "semantic_flow/matcher/census_descriptor.h"
 #include "semantic_flow/matcher/confidence.h"
@@ -63,27 +64,6 @@ void runConcurrently(const std::vector<std::function<void()>>& jobs) {
 
 bool hasInstances(const cv::Mat& instances) {
   return !instances.empty() && cv::countNonZero(instances) > 0;
-}
-
-cv::Mat toBgr8(const cv::Mat& image) {
-  cv::Mat img = image;
-  if (img.depth() == CV_16U) img.convertTo(img, CV_8U, 1.0 / 256.0);
-  if (img.depth() != CV_8U) throw Error("FlowPipeline: images must be 8- or 16-bit");
-  cv::Mat bgr;
-  switch (img.channels()) {
-    case 1:
-      cv::cvtColor(img, bgr, cv::COLOR_GRAY2BGR);
-      break;
-    case 3:
-      bgr = img;
-      break;
-    case 4:
-      cv::cvtColor(img, bgr, cv::COLOR_BGRA2BGR);
-      break;
-    default:
-      throw Error("FlowPipeline: images must have 1, 3 or 4 channels");
-  }
-  return bgr;
 }
 
 // F of the scaled images -> F of the input images: x_s = S x with S = diag(s, s, 1).

@@ -13,6 +13,7 @@
 #include <opencv2/imgcodecs.hpp>
 
 #include "semantic_flow/error.h"
+#include "semantic_flow/image_conversion.h"
 #include "semantic_flow/io/calib_io.h"
 #include "semantic_flow/io/flow_io.h"
 #include "semantic_flow/io/kitti_layout.h"
@@ -366,4 +367,26 @@ TEST_F(IoLayout, Errors) {
   EXPECT_THROW(sf::listKittiPairs(dir_.string()), sf::Error);  // no image_2
   fs::create_directories(dir_ / "image_2");
   EXPECT_THROW(sf::listKittiPairs(dir_.string()), sf::Error);  // no pair
+}
+
+// The shared conversions: 16-bit rescaled so that 65535 is 255, grey / BGRA to BGR, and a clear
+// error for what no stage takes.
+TEST(ImageConversion, EightBitBgrAndGreyFromWhatTheStagesAccept) {
+  cv::Mat mono16(2, 3, CV_16UC1, cv::Scalar(65535));
+  mono16.at<uint16_t>(1, 2) = 257;
+  const cv::Mat bgr = semantic_flow::toBgr8(mono16);
+  ASSERT_EQ(bgr.type(), CV_8UC3);
+  EXPECT_EQ(bgr.at<cv::Vec3b>(0, 0), cv::Vec3b(255, 255, 255));
+  EXPECT_EQ(bgr.at<cv::Vec3b>(1, 2), cv::Vec3b(1, 1, 1));
+  const cv::Mat bgra(2, 2, CV_8UC4, cv::Scalar(10, 20, 30, 40));
+  EXPECT_EQ(semantic_flow::toBgr8(bgra).at<cv::Vec3b>(1, 1), cv::Vec3b(10, 20, 30));
+  const cv::Mat colour(2, 2, CV_8UC3, cv::Scalar(0, 0, 255));
+  EXPECT_EQ(semantic_flow::toBgr8(colour).data, colour.data);  // no copy
+  const cv::Mat grey = semantic_flow::toGrey8(colour);
+  ASSERT_EQ(grey.type(), CV_8UC1);
+  EXPECT_EQ(grey.at<uint8_t>(0, 0), 76);  // 0.299 * 255
+  EXPECT_EQ(semantic_flow::toGrey8(grey).data, grey.data);
+  EXPECT_THROW(semantic_flow::toBgr8(cv::Mat(2, 2, CV_32FC1)), semantic_flow::Error);
+  EXPECT_THROW(semantic_flow::toBgr8(cv::Mat(2, 2, CV_8UC2)), semantic_flow::Error);
+  EXPECT_THROW(semantic_flow::toGrey8(cv::Mat()), semantic_flow::Error);
 }

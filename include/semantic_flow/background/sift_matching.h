@@ -23,8 +23,6 @@ struct SiftKeypoints {
     return image_size == size && max_features == features;
   }
 };
-// The image as 8-bit grey (itself when it is; BGR converted); throws Error for other types.
-cv::Mat toGrey(const cv::Mat& image);
 // SIFT on an 8-bit grey or BGR image with at most max_features keypoints (0 = all).
 SiftKeypoints detectSift(const cv::Mat& image, int max_features);
 // Lowe's ratio test: for each row of d1 (CV_32F descriptors) its nearest row of d2 when that is

@@ -21,6 +21,8 @@
 #include <nlohmann/json.hpp>
 #include <opencv2/core.hpp>
 
+#include "semantic_flow/image_conversion.h"
+
 namespace semantic_flow {
 
 struct FeatureNetworkConfig {
@@ -70,8 +72,6 @@ struct ImageNormalisation {
   float inv_std = 1.f;
   static ImageNormalisation of(const cv::Mat& bgr8);
 };
-// Converts an image to 3-channel 8-bit BGR (accepts CV_8UC1/3/4 and 16-bit, rescaled).
-cv::Mat toBgr8(const cv::Mat& image);
 // 1 x 3 x H x W float tensor of the normalised image (unpadded).
 torch::Tensor imageToTensor(const cv::Mat& image);
 
