@@ -181,8 +181,9 @@ BackgroundGeometry estimateBackgroundGeometry(const cv::Mat& image1, const cv::M
         "estimateBackgroundGeometry: the SIFT images must be of one size, at least the "
         "flow's");
   }
-  const cv::Mat g1 = toGrey8(hires ? sift_source->image1 : image1);
-  const cv::Mat g2 = toGrey8(hires ? sift_source->image2 : image2);
+  // The images SIFT runs on (detectSift makes them grey; with a cache only their size matters).
+  const cv::Mat& g1 = hires ? sift_source->image1 : image1;
+  const cv::Mat& g2 = hires ? sift_source->image2 : image2;
   // SIFT-image pixels per flow pixel, per axis.
   const double fx = static_cast<double>(g1.cols) / image1.cols;
   const double fy = static_cast<double>(g1.rows) / image1.rows;

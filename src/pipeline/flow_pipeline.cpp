@@ -189,11 +189,9 @@ struct FlowPipeline::Frame {
   bool intrinsics_known = false;
   FeatureMap features;
   // Features of the copies shrunk by each of options.object_scales, computed with the frame when
-  // it or the frame before it has instances, else the first time a pair with objects needs them,
-  // and kept with the frame: in push() a frame is the second of one pair and the first of the
-  // next, so each frame's copies are computed once. Mutable: a cache of a const frame; run() is
-  // never called concurrently on one pipeline.
-  mutable std::vector<FeatureMap> shrunk;
+  // it or the frame before it has instances and kept with it: in push() a frame is the second of
+  // one pair and the first of the next, so each frame's copies are computed once.
+  std::vector<FeatureMap> shrunk;
   // SIFT of the image the background's SIFT runs on (`input` when it is set and the options say
   // so, else `image`), found once per frame beside its features.
   SiftKeypoints sift;
@@ -407,23 +405,22 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
       selectConfidentFraction(aggregated, confidence, options_.confident_fraction);
   out.seconds.matching = since(t0);
 
-  // Features of shrunk copies of both frames for the scale-adaptive object costs (usually
-  // computed with the frames already).
+  // Features of shrunk copies of both frames for the scale-adaptive object costs: computeFrames
+  // made them for both frames of every pair with objects (process and push).
   ObjectFlowInputs object_inputs;
   object_inputs.intrinsics_known = a.intrinsics_known;
   if (!ids.empty() && !options_.object_scales.empty()) {
-    const auto tf = Clock::now();
     for (const Frame* frame : {&a, &b}) {
-      if (frame->shrunk.size() == options_.object_scales.size()) continue;  // cached
-      frame->shrunk.clear();
-      for (double f : options_.object_scales)
-        frame->shrunk.push_back(shrunkFeatures(frame->image, f));
+      if (frame->shrunk.size() != options_.object_scales.size()) {
+        throw Error(
+            "FlowPipeline: internal error: a frame of a pair with objects lacks its "
+            "shrunk copies");
+      }
     }
     for (size_t k = 0; k < options_.object_scales.size(); ++k) {
       object_inputs.levels1.push_back({options_.object_scales[k], &a.shrunk[k]});
       object_inputs.levels2.push_back({options_.object_scales[k], &b.shrunk[k]});
     }
-    out.seconds.features += since(tf);
   }
 
   // 4. Objects (the background's F, at the processing scale, is one of their hypotheses), each
