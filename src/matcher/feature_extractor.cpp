@@ -1,7 +1,9 @@
 #include "semantic_flow/matcher/feature_extractor.h"
 
 #include <algorithm>
-#include <cstring>
+#include <cstddef>
+#include <cstdint>
+#include <iterator>
 
 #include <ATen/core/dispatch/Dispatcher.h>
 #include <torch/torch.h>
@@ -31,6 +33,37 @@ const char* toString(FeaturePrecision p) {
 }
 
 namespace {
+
+// Reads quint8 bytes as dequantised floats, (byte - zero_point) * scale, so that a std::vector
+// can be filled from them in one pass (see FeatureExtractor::compute).
+class DequantizingIterator {
+ public:
+  using iterator_category = std::forward_iterator_tag;
+  using value_type = float;
+  using difference_type = std::ptrdiff_t;
+  using pointer = const float*;
+  using reference = float;
+
+  DequantizingIterator(const uint8_t* p, int zero_point, float scale)
+      : p_(p), zero_point_(zero_point), scale_(scale) {}
+  float operator*() const { return (*p_ - zero_point_) * scale_; }
+  DequantizingIterator& operator++() {
+    ++p_;
+    return *this;
+  }
+  DequantizingIterator operator++(int) {
+    DequantizingIterator old = *this;
+    ++p_;
+    return old;
+  }
+  bool operator==(const DequantizingIterator& o) const { return p_ == o.p_; }
+  bool operator!=(const DequantizingIterator& o) const { return p_ != o.p_; }
+
+ private:
+  const uint8_t* p_;
+  int zero_point_;
+  float scale_;
+};
 
 // The int8 path calls libtorch's quantised operators through the dispatcher (boxed calls on
 // IValues): their C++ wrappers and the packed-weight class are not in libtorch's public headers.
@@ -192,14 +225,18 @@ FeatureMap FeatureExtractor::compute(const cv::Mat& image) const {
   if (f.width != image.cols || f.height != image.rows) {
     throw Error("feature extractor: output size differs from the image's (internal error)");
   }
-  f.data.resize(static_cast<size_t>(hwc.numel()));
+  // assign() from a range fills fresh storage directly; resize() would first zero it (60 MB
+  // per half-scale map, four maps per frame: ~3 % of a frame's CPU).
+  const auto n = static_cast<std::ptrdiff_t>(hwc.numel());
   if (int8) {
     const float scale = static_cast<float>(y.q_scale());
     const int zero_point = static_cast<int>(y.q_zero_point());
     const uint8_t* src = hwc.data_ptr<uint8_t>();
-    for (size_t i = 0; i < f.data.size(); ++i) f.data[i] = (src[i] - zero_point) * scale;
+    f.data.assign(DequantizingIterator(src, zero_point, scale),
+                  DequantizingIterator(src + n, zero_point, scale));
   } else {
-    std::memcpy(f.data.data(), hwc.data_ptr<float>(), f.data.size() * sizeof(float));
+    const float* src = hwc.data_ptr<float>();
+    f.data.assign(src, src + n);
   }
   return f;
 }
