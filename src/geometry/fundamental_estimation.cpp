@@ -11,6 +11,7 @@
 #include <opencv2/calib3d.hpp>
 
 #include "semantic_flow/error.h"
+#include "semantic_flow/geometry/eight_point.h"
 #include "semantic_flow/geometry/epipolar.h"
 
 namespace semantic_flow {
@@ -110,20 +111,6 @@ bool precheck(const Matches& m, const FundamentalOptions& o, EpipolarFit* fit) {
     return false;
   }
   return true;
-}
-
-// Hartley's normalisation: centroid to the origin, mean distance sqrt(2).
-Eigen::Matrix3d normalizer(const std::vector<Eigen::Vector2d>& p) {
-  Eigen::Vector2d c = Eigen::Vector2d::Zero();
-  for (const auto& q : p) c += q;
-  c /= static_cast<double>(p.size());
-  double mean_dist = 0;
-  for (const auto& q : p) mean_dist += (q - c).norm();
-  mean_dist /= static_cast<double>(p.size());
-  const double s = mean_dist > 0 ? std::sqrt(2.0) / mean_dist : 1.0;
-  Eigen::Matrix3d T;
-  T << s, 0, -s * c.x(), 0, s, -s * c.y(), 0, 0, 1;
-  return T;
 }
 
 // Draws kSampleSize distinct indices of [0, n).
@@ -278,63 +265,6 @@ std::vector<double> squaredEpipolarErrors(const Eigen::Matrix3d& F,
     err[i] = d * d;
   }
   return err;
-}
-
-// eightPoint with optional Sampson weights from a previous estimate `prior`.
-static bool weightedEightPoint(const std::vector<Eigen::Vector2d>& p1,
-                               const std::vector<Eigen::Vector2d>& p2, const Eigen::Matrix3d* prior,
-                               Eigen::Matrix3d* F) {
-  if (p1.size() != p2.size() || p1.size() < static_cast<size_t>(kSampleSize)) {
-    throw Error("eightPoint: need two equally long lists of at least 8 points");
-  }
-  const Eigen::Matrix3d T1 = normalizer(p1), T2 = normalizer(p2);
-  // x2^T F x1 = sum_ij x2_i F_ij x1_j: one row of A per match, F row-major. The normal
-  // equations A^T A are well conditioned on normalised coordinates and keep this O(n).
-  Eigen::Matrix<double, 9, 9> AtA = Eigen::Matrix<double, 9, 9>::Zero();
-  for (size_t i = 0; i < p1.size(); ++i) {
-    const Eigen::Vector3d a = T1 * p1[i].homogeneous();
-    const Eigen::Vector3d b = T2 * p2[i].homogeneous();
-    Eigen::Matrix<double, 9, 1> row;
-    row << b.x() * a.x(), b.x() * a.y(), b.x(), b.y() * a.x(), b.y() * a.y(), b.y(), a.x(), a.y(),
-        1.0;
-    double w = 1.0;
-    if (prior) {
-      // Sampson weighting: the algebraic residual x2^T F x1 divided by its first-order standard
-      // deviation (in pixels) under the previous estimate, so the least squares approximate
-      // the geometric error instead of favouring points far from the image centre.
-      const Eigen::Vector3d l2 = *prior * p1[i].homogeneous();
-      const Eigen::Vector3d l1 = prior->transpose() * p2[i].homogeneous();
-      const double den = l2.head<2>().squaredNorm() + l1.head<2>().squaredNorm();
-      if (!(den > 0)) continue;
-      // The row lives in normalised coordinates: x2n^T Fn x1n = s * x2^T F x1 for one global
-      // scale s, which does not change the minimiser; the weight is 1 / den.
-      w = 1.0 / den;
-    }
-    AtA.noalias() += w * row * row.transpose();
-  }
-  // AtA is symmetric PSD, so its SVD is its eigendecomposition (JacobiSVD: accurate at this
-  // size, and unlike SelfAdjointEigenSolver free of GCC 12's AVX-512 false warnings).
-  const Eigen::JacobiSVD<Eigen::Matrix<double, 9, 9>> svd9(AtA, Eigen::ComputeFullV);
-  const auto& ev = svd9.singularValues();  // descending, = squared singular values of A
-  // A second (near-)null direction means the matches do not pin F down.
-  if (!(ev(0) > 0) || ev(7) <= 1e-12 * ev(0)) return false;
-  const Eigen::Matrix<double, 9, 1> f = svd9.matrixV().col(8);
-  Eigen::Matrix3d Fn;
-  Fn << f(0), f(1), f(2), f(3), f(4), f(5), f(6), f(7), f(8);
-  Eigen::JacobiSVD<Eigen::Matrix3d> svd(Fn, Eigen::ComputeFullU | Eigen::ComputeFullV);
-  Eigen::Vector3d s = svd.singularValues();
-  s(2) = 0;
-  const Eigen::Matrix3d F2 = svd.matrixU() * s.asDiagonal() * svd.matrixV().transpose();
-  const Eigen::Matrix3d out = T2.transpose() * F2 * T1;
-  const double n = out.norm();
-  if (!(n > 0) || !std::isfinite(n)) return false;
-  *F = out / n;
-  return true;
-}
-
-bool eightPoint(const std::vector<Eigen::Vector2d>& p1, const std::vector<Eigen::Vector2d>& p2,
-                Eigen::Matrix3d* F) {
-  return weightedEightPoint(p1, p2, nullptr, F);
 }
 
 EpipolarFit estimateFundamental(const std::vector<cv::Point2f>& p1_in,

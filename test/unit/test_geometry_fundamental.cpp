@@ -249,6 +249,37 @@ TEST(FundamentalEstimation, EightPointOnExactAndDegenerateSets) {
                Error);
 }
 
+TEST(FundamentalEstimation, MinimalSolverAgreesWithTheLeastSquaresPath) {
+  // Eight matches leave a one-dimensional null space whatever the rows' weights, so the minimal
+  // solver (QR of the design matrix) and the weighted least-squares path (SVD of the normal
+  // equations) must find the same F, here on noisy matches where neither is exact.
+  const Eigen::Matrix3d K = kittiK();
+  const Eigen::Matrix3d prior = fundamentalFromMotion(K, kR, kT);
+  for (uint32_t seed = 1; seed <= 20; ++seed) {
+    const TwoViews tv = makeViews(K, kR, kT, 8, 0.0, 0.7, seed);
+    std::vector<Eigen::Vector2d> a, b;
+    for (size_t i = 0; i < tv.p1.size(); ++i) {
+      a.emplace_back(tv.p1[i].x, tv.p1[i].y);
+      b.emplace_back(tv.p2[i].x, tv.p2[i].y);
+    }
+    Eigen::Matrix3d F_min, F_ls;
+    ASSERT_TRUE(eightPoint(a, b, &F_min)) << "seed " << seed;
+    ASSERT_TRUE(weightedEightPoint(a, b, &prior, &F_ls)) << "seed " << seed;
+    EXPECT_LT(signFreeDiff(F_min, F_ls), 1e-6) << "seed " << seed;
+    EXPECT_NEAR(F_min.norm(), 1.0, 1e-12);
+    EXPECT_NEAR(F_min.determinant(), 0.0, 1e-12);
+  }
+  // Collinear points leave F undetermined in both paths.
+  std::vector<Eigen::Vector2d> line1, line2;
+  for (int i = 0; i < 8; ++i) {
+    line1.emplace_back(100.0 + 37.0 * i, 50.0 + 11.0 * i);
+    line2.emplace_back(103.0 + 36.0 * i, 52.0 + 11.5 * i);
+  }
+  Eigen::Matrix3d F;
+  EXPECT_FALSE(eightPoint(line1, line2, &F));
+  EXPECT_FALSE(weightedEightPoint(line1, line2, &prior, &F));
+}
+
 TEST(FundamentalEstimation, APriorIsOneMoreHypothesisRankedLikeTheSamples) {
   const Eigen::Matrix3d K = kittiK();
   const TwoViews noisy = makeViews(K, kR, kT, 400, 0.3, 0.4, 5);

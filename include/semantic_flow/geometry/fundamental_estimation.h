@@ -24,6 +24,7 @@
 #include <Eigen/Core>
 #include <opencv2/core.hpp>
 
+#include "semantic_flow/geometry/eight_point.h"
 #include "semantic_flow/geometry/motion_refinement.h"
 
 namespace semantic_flow {
@@ -110,13 +111,6 @@ struct EssentialFit : EpipolarFit {
 EssentialFit estimateEssential(const std::vector<cv::Point2f>& p1,
                                const std::vector<cv::Point2f>& p2, const Eigen::Matrix3d& K,
                                const FundamentalOptions& options = FundamentalOptions());
-
-// The normalised 8-point algorithm on the given matches (8 or more, least squares beyond):
-// Hartley normalisation, SVD null vector, rank 2 enforced, unit Frobenius norm. Returns false
-// (and leaves F untouched) when the matches do not determine F (nullspace of dimension > 1,
-// e.g. collinear or repeated points).
-bool eightPoint(const std::vector<Eigen::Vector2d>& p1, const std::vector<Eigen::Vector2d>& p2,
-                Eigen::Matrix3d* F);
 
 // F = K2^-T E K1^-1 (unit Frobenius norm).
 Eigen::Matrix3d fundamentalFromEssential(const Eigen::Matrix3d& E, const Eigen::Matrix3d& K1,
