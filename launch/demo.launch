@@ -39,6 +39,8 @@
   <arg name="max_cloud_depth" default="80.0"/>
   <arg name="cloud_stride" default="2"/>
   <arg name="marker_size" default="2.0"/>
+  <!-- the manager's allocator (semantic_flow.launch) -->
+  <arg name="preload" default="libtcmalloc_minimal.so.4"/>
   <!-- rviz: its layout names the topics of the default namespace (/semantic_flow/...); with
        another namespace, pass a config that names yours. -->
   <arg name="rviz" default="false"/>
@@ -84,6 +86,7 @@
     <arg name="max_cloud_depth" value="$(arg max_cloud_depth)"/>
     <arg name="cloud_stride" value="$(arg cloud_stride)"/>
     <arg name="marker_size" value="$(arg marker_size)"/>
+    <arg name="preload" value="$(arg preload)"/>
   </include>
 
   <node if="$(arg rviz)" pkg="rviz" type="rviz" name="rviz" args="-d $(arg rviz_config)"/>

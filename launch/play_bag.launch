@@ -49,6 +49,8 @@
   <arg name="max_cloud_depth" default="80.0"/>
   <arg name="cloud_stride" default="2"/>
   <arg name="marker_size" default="2.0"/>
+  <!-- the manager's allocator (semantic_flow.launch) -->
+  <arg name="preload" default="libtcmalloc_minimal.so.4"/>
 
   <param name="use_sim_time" value="$(arg use_sim_time)"/>
 
@@ -81,6 +83,7 @@
     <arg name="max_cloud_depth" value="$(arg max_cloud_depth)"/>
     <arg name="cloud_stride" value="$(arg cloud_stride)"/>
     <arg name="marker_size" value="$(arg marker_size)"/>
+    <arg name="preload" value="$(arg preload)"/>
   </include>
 
   <!-- The rviz config shows the nodelet's input as <namespace>/image: point it at the bag's. -->

@@ -22,10 +22,17 @@
   <arg name="max_cloud_depth" default="80.0"/>
   <arg name="cloud_stride" default="2"/>
   <arg name="marker_size" default="2.0"/>
+  <!-- Allocator of the manager started here. The network's and the stages' large buffers
+       page-fault on every frame with glibc's malloc (it maps blocks over 32 MB afresh each
+       time); tcmalloc keeps them. A nodelet cannot swap the allocator of a running manager, so
+       a manager of your own needs the same LD_PRELOAD; libc.so.6 = glibc's malloc. -->
+  <arg name="preload" default="libtcmalloc_minimal.so.4"/>
 
   <group ns="$(arg namespace)">
     <node if="$(arg start_manager)" pkg="nodelet" type="nodelet" name="$(arg manager)"
-          args="manager" output="screen"/>
+          args="manager" output="screen">
+      <env name="LD_PRELOAD" value="$(arg preload)"/>
+    </node>
     <node pkg="nodelet" type="nodelet" name="flow"
           args="load semantic_flow/FlowNodelet $(arg manager)" output="screen">
       <remap from="image" to="$(arg image)"/>

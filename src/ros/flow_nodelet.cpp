@@ -40,6 +40,8 @@
 //                         units of the frame's translation, |t| = 1).
 //   ~cloud_stride    2    the cloud samples every n-th pixel in x and y.
 //   ~marker_size     2.0  arrow length of the markers (same units as the cloud).
+#include <dlfcn.h>
+
 #include <algorithm>
 #include <atomic>
 #include <cmath>
@@ -154,6 +156,7 @@ class FlowNodelet : public nodelet::Nodelet {
   ros::Timer diagnostics_timer_;
   std::mutex connect_mutex_;
   bool subscribed_ = false;
+  bool tcmalloc_ = false;  // the process's malloc is tcmalloc (see tcmallocIsTheAllocator)
 
   // Input state (callback threads).
   std::mutex input_mutex_;
@@ -209,6 +212,19 @@ double angleDeg(const Eigen::Vector3d& a, const Eigen::Vector3d& b) {
   return std::acos(std::clamp(a.normalized().dot(b.normalized()), -1.0, 1.0)) * 180.0 / M_PI;
 }
 
+// Whether the process's malloc is tcmalloc's. This library links tcmalloc, but a manager that
+// did not preload it resolved malloc to glibc's before the nodelet was loaded: tcmalloc is then
+// mapped but unused, and the pipeline's large buffers (60 MB feature maps at half scale, the
+// network's activations) page-fault afresh on every frame. Measured on the demo drive at
+// 1242x375: 2.0-2.1 s per frame with glibc against 1.6 s with tcmalloc, the same flow.
+bool tcmallocIsTheAllocator() {
+  void* tc = dlopen("libtcmalloc_minimal.so.4", RTLD_LAZY | RTLD_NOLOAD);
+  if (!tc) return false;
+  const bool active = dlsym(tc, "malloc") == dlsym(RTLD_DEFAULT, "malloc");
+  dlclose(tc);
+  return active;
+}
+
 }  // namespace
 
 FlowNodelet::~FlowNodelet() {
@@ -236,6 +252,13 @@ void FlowNodelet::onInit() {
   pnh.param("max_cloud_depth", max_cloud_depth_, 80.0);
   pnh.param("cloud_stride", cloud_stride_, 2);
   pnh.param("marker_size", marker_size_, 2.0);
+  tcmalloc_ = tcmallocIsTheAllocator();
+  if (!tcmalloc_) {
+    NODELET_WARN(
+        "this process allocates with glibc's malloc: the pipeline runs ~25 %% slower per frame. "
+        "Start the nodelet manager with LD_PRELOAD=libtcmalloc_minimal.so.4 (semantic_flow.launch "
+        "does; see its 'preload' argument)");
+  }
   if (tf_timeout_ < 0) {
     NODELET_WARN("~tf_timeout %g < 0: using 0", tf_timeout_);
     tf_timeout_ = 0;
@@ -768,6 +791,7 @@ void FlowNodelet::diagnose(diagnostic_updater::DiagnosticStatusWrapper& stat) {
   stat.add("frames dropped (busy)", frames_dropped_);
   stat.add("frames rejected (bad input)", frames_rejected_);
   stat.add("errors", errors_);
+  stat.add("allocator", tcmalloc_ ? "tcmalloc" : "glibc malloc (~25 % slower: preload tcmalloc)");
   stat.add("seconds features", last_timings_.features);
   stat.add("seconds matching", last_timings_.matching);
   stat.add("seconds background", last_timings_.background);
