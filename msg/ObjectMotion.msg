@@ -6,7 +6,7 @@ uint16 instance_id
 float64[9] F
 uint32 inlier_count
 uint32 match_count
-# Median epipolar distance of the inliers, pixels.
+# Root-mean-square epipolar distance of the inliers, input-image pixels.
 float32 residual_px
 # One of STATUS_* below.
 uint8 status

@@ -47,6 +47,7 @@
 #include <cmath>
 #include <condition_variable>
 #include <cstdio>
+#include <cstring>
 #include <memory>
 #include <mutex>
 #include <optional>
@@ -210,6 +211,24 @@ constexpr double kUnplacedMarkerDepth = 10.0;
 
 double angleDeg(const Eigen::Vector3d& a, const Eigen::Vector3d& b) {
   return std::acos(std::clamp(a.normalized().dot(b.normalized()), -1.0, 1.0)) * 180.0 / M_PI;
+}
+
+// A frame without texture (a black, covered or saturated camera): every channel's standard
+// deviation below one grey level. Its flow is whatever the priors give: worth a warning.
+bool isUniform(const cv::Mat& bgr) {
+  cv::Scalar mean, stddev;
+  cv::meanStdDev(bgr, mean, stddev);
+  return stddev[0] < 1.0 && stddev[1] < 1.0 && stddev[2] < 1.0;
+}
+
+// Byte for byte the same image (a stalled driver re-sending its buffer, a duplicated message).
+bool identicalImages(const cv::Mat& a, const cv::Mat& b) {
+  if (a.size() != b.size() || a.type() != b.type()) return false;
+  const size_t row = a.cols * a.elemSize();
+  for (int y = 0; y < a.rows; ++y) {
+    if (std::memcmp(a.ptr(y), b.ptr(y), row) != 0) return false;
+  }
+  return true;
 }
 
 // Whether the process's malloc is tcmalloc's. This library links tcmalloc, but a manager that
@@ -451,6 +470,12 @@ void FlowNodelet::enqueue(const sensor_msgs::ImageConstPtr& image,
     ++frames_rejected_;
     return;
   }
+  if (isUniform(job.image)) {
+    NODELET_WARN_THROTTLE(5,
+                          "frame %.3f is uniform (a black, covered or saturated camera?): its "
+                          "flow carries no information",
+                          image->header.stamp.toSec());
+  }
   if (masks) {
     if (!masksToIds(*masks, job.instances, &why) || job.instances.size() != job.image.size()) {
       if (why.empty()) {
@@ -566,6 +591,12 @@ void FlowNodelet::workerLoop() {
         // Time went back (a looping bag): tf's history is from the future now.
         if (tf_buffer_) tf_buffer_->clear();
       }
+      if (previous && identicalImages(previous->image, job.image)) {
+        NODELET_WARN_THROTTLE(5,
+                              "frame %.3f is identical to the previous one (%.3f; a stalled camera "
+                              "driver or a repeated message?): zero flow",
+                              job.header.stamp.toSec(), previous->header.stamp.toSec());
+      }
       std::optional<RigidMotion> tf_motion;
       if (previous && previous->image.size() == job.image.size()) {
         tf_motion = lookupEgoMotion(*previous, job);
@@ -631,9 +662,10 @@ void FlowNodelet::publish(const Job& current, const Job& previous_job, const Pip
   const std_msgs::Header& previous = previous_job.header;
   if (flow_pub_.getNumSubscribers() > 0) flow_pub_.publish(flowToMessage(r.flow, previous));
   if (color_pub_.getNumSubscribers() > 0) {
+    cv::Mat rgb;
+    cv::cvtColor(flowToColor(r.flow), rgb, cv::COLOR_BGR2RGB);
     color_pub_.publish(
-        cv_bridge::CvImage(previous, sensor_msgs::image_encodings::BGR8, flowToColor(r.flow))
-            .toImageMsg());
+        cv_bridge::CvImage(previous, sensor_msgs::image_encodings::RGB8, rgb).toImageMsg());
   }
   if (confidence_pub_.getNumSubscribers() > 0) {
     confidence_pub_.publish(

@@ -13,6 +13,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "semantic_flow/geometry/epipolar.h"
+#include "semantic_flow/image_conversion.h"
 
 namespace semantic_flow {
 
@@ -47,9 +48,7 @@ bool imageToBgr8(const sensor_msgs::Image& msg, cv::Mat& bgr, std::string* why) 
     cv::cvtColor(v, bgr, cv::COLOR_GRAY2BGR);
   } else if (e == enc::MONO16 || e == enc::TYPE_16UC1) {
     if (!view(msg, CV_16UC1, v, why)) return false;
-    cv::Mat grey;
-    v.convertTo(grey, CV_8U, 1.0 / 256.0);
-    cv::cvtColor(grey, bgr, cv::COLOR_GRAY2BGR);
+    bgr = toBgr8(v);  // 65535 -> 255, as the pipeline scales 16-bit inputs
   } else if (e == enc::BGR8 || e == enc::TYPE_8UC3) {
     if (!view(msg, CV_8UC3, v, why)) return false;
     bgr = v.clone();

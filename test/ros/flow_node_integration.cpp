@@ -12,11 +12,14 @@
 #include <map>
 #include <mutex>
 #include <optional>
+#include <string>
+#include <vector>
 
 #include <cv_bridge/cv_bridge.h>
 #include <diagnostic_msgs/DiagnosticArray.h>
 #include <geometry_msgs/TransformStamped.h>
 #include <ros/ros.h>
+#include <rosgraph_msgs/Log.h>
 #include <sensor_msgs/CameraInfo.h>
 #include <sensor_msgs/Image.h>
 #include <sensor_msgs/PointCloud2.h>
@@ -50,6 +53,7 @@ class NodeHarness {
     points_sub_ = nh_.subscribe("points", 10, &NodeHarness::pointsCb, this);
     ego_sub_ = nh_.subscribe("ego_motion", 10, &NodeHarness::egoCb, this);
     diagnostics_sub_ = nh_.subscribe("/diagnostics", 10, &NodeHarness::diagnosticsCb, this);
+    rosout_sub_ = nh_.subscribe("/rosout", 100, &NodeHarness::rosoutCb, this);
   }
 
   // The camera's pose (camera-to-world) at `stamp` on tf: world -> camera.
@@ -112,6 +116,15 @@ class NodeHarness {
     });
     if (!ok) return std::nullopt;
     return *last_objects_;
+  }
+  // Whether a warning (or worse) of the node under test whose text contains `needle` arrived
+  // on /rosout, waiting up to `seconds` for it.
+  bool waitWarning(const std::string& needle, double seconds) {
+    std::unique_lock<std::mutex> lock(mutex_);
+    return cv_.wait_for(lock, std::chrono::duration<double>(seconds), [&] {
+      return std::any_of(warnings_.begin(), warnings_.end(),
+                         [&](const std::string& w) { return w.find(needle) != std::string::npos; });
+    });
   }
   int flowsReceived() {
     std::lock_guard<std::mutex> lock(mutex_);
@@ -181,6 +194,12 @@ class NodeHarness {
     if (m->markers.empty()) return;
     store(markers_, *m, m->markers.front().header.stamp);
   }
+  void rosoutCb(const rosgraph_msgs::LogConstPtr& m) {
+    if (m->level < rosgraph_msgs::Log::WARN || m->name == ros::this_node::getName()) return;
+    std::lock_guard<std::mutex> lock(mutex_);
+    warnings_.push_back(m->msg);
+    cv_.notify_all();
+  }
   void diagnosticsCb(const diagnostic_msgs::DiagnosticArrayConstPtr& m) {
     std::lock_guard<std::mutex> lock(mutex_);
     for (const auto& status : m->status) {
@@ -195,7 +214,8 @@ class NodeHarness {
   ros::NodeHandle nh_;
   ros::Publisher image_pub_, masks_pub_, info_pub_;
   ros::Subscriber flow_sub_, objects_sub_;
-  ros::Subscriber overlay_sub_, markers_sub_, points_sub_, ego_sub_, diagnostics_sub_;
+  ros::Subscriber overlay_sub_, markers_sub_, points_sub_, ego_sub_, diagnostics_sub_, rosout_sub_;
+  std::vector<std::string> warnings_;  // texts of the other nodes' warnings on /rosout
   tf2_ros::TransformBroadcaster tf_;
   std::map<double, sensor_msgs::Image> overlays_;
   std::map<double, visualization_msgs::MarkerArray> markers_;
@@ -350,6 +370,7 @@ TEST_F(Fixture, FlowAndObjectsOnASyntheticDrive) {
   ASSERT_TRUE(harness->waitForNode(60.0)) << "the node never subscribed to image/instances";
   harness->publishInfo(drive->K(), drive->frame(0).image.size());
   ros::WallDuration(0.3).sleep();
+  int objects_checked = 0;  // objects whose F met the ground truth's correspondences
   for (int i = 0; i < 3; ++i) {
     const sf::SyntheticFrame f = drive->frame(i);
     harness->publish(f.image, enc::BGR8, &f.instance, stamp(i));
@@ -391,6 +412,7 @@ TEST_F(Fixture, FlowAndObjectsOnASyntheticDrive) {
       }
       if (n > 50) {
         EXPECT_LT(sum / n, 2.0) << "object " << o.instance_id;
+        ++objects_checked;
       }
     }
     // The displays, all on the previous frame's header.
@@ -425,6 +447,7 @@ TEST_F(Fixture, FlowAndObjectsOnASyntheticDrive) {
     // deg); a sign or convention error would be 90-180 deg.
     EXPECT_LT(angleDeg(t, gt.ego.t), 25.0);
   }
+  EXPECT_GT(objects_checked, 0) << "no object was large and fitted enough to check its F";
 }
 
 TEST_F(Fixture, BadInputGivesWarningsAndTheNodeRecovers) {
@@ -437,6 +460,7 @@ TEST_F(Fixture, BadInputGivesWarningsAndTheNodeRecovers) {
   ros::WallDuration(0.3).sleep();
   harness->publish(f4.image, enc::BGR8, &f4.instance, stamp(4));
   ASSERT_TRUE(harness->waitFlow(stamp(3), kWait)) << "no flow after a wrong-size mask";
+  EXPECT_TRUE(harness->waitWarning("ignoring the instance mask", 5.0));
   // An unsupported encoding: dropped with a warning, nothing published for it.
   cv::Mat floats;
   f5.image.convertTo(floats, CV_32FC3);
@@ -444,18 +468,22 @@ TEST_F(Fixture, BadInputGivesWarningsAndTheNodeRecovers) {
   harness->publish(floats, enc::TYPE_32FC3, &f5.instance, stamp(5));
   ros::WallDuration(1.5).sleep();
   EXPECT_EQ(harness->flowsReceived(), before);
+  EXPECT_TRUE(harness->waitWarning("dropping image", 5.0));
   // Masks missing: after the timeout the node processes without them.
   harness->publish(f5.image, enc::BGR8, nullptr, stamp(6));
   EXPECT_TRUE(harness->waitFlow(stamp(4), kWait)) << "no flow without masks";
+  EXPECT_TRUE(harness->waitWarning("processing without masks", 5.0));
   // A black frame and two identical frames: no crash, flow keeps coming.
   const cv::Mat black = cv::Mat::zeros(f5.image.size(), CV_8UC3);
   harness->publish(black, enc::BGR8, &f5.instance, stamp(7));
   EXPECT_TRUE(harness->waitFlow(stamp(6), kWait)) << "no flow into a black frame";
+  EXPECT_TRUE(harness->waitWarning("is uniform", 5.0));
   harness->publish(f5.image, enc::BGR8, &f5.instance, stamp(8));
   EXPECT_TRUE(harness->waitFlow(stamp(7), kWait));
   harness->publish(f5.image, enc::BGR8, &f5.instance, stamp(9));
   const auto same = harness->waitFlow(stamp(8), kWait);
   ASSERT_TRUE(same) << "no flow between identical frames";
+  EXPECT_TRUE(harness->waitWarning("is identical to the previous one", 5.0));
   const sf::FlowField zero = toFlow(*same);
   EXPECT_LT(cv::norm(cv::mean(zero.flow)), 0.5) << "identical frames must give ~zero flow";
   // Time going back (a looping bag): the node resets and then gives correct flow again.
@@ -465,6 +493,7 @@ TEST_F(Fixture, BadInputGivesWarningsAndTheNodeRecovers) {
   harness->publish(f1.image, enc::BGR8, &f1.instance, stamp(1));
   const auto again = harness->waitFlow(stamp(0), kWait);
   ASSERT_TRUE(again) << "no flow after time went back";
+  EXPECT_TRUE(harness->waitWarning("time went back", 5.0));
   const sf::SyntheticPair gt = drive->pair(0);
   EXPECT_NEAR(flAll(gt, *again), expectedFl(gt), 0.5);
 }
