@@ -508,8 +508,11 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
   // The objects' flow over the background's.
   t0 = Clock::now();
   FlowField semi_dense(cv::Mat(size, CV_32FC2, cv::Scalar(0, 0)), cv::Mat::zeros(size, CV_8U));
+  cv::Mat source_instance = cv::Mat::zeros(size, CV_16U);
   for (size_t i = 0; i < ids.size(); ++i) {
     const ObjectFlowResult& r = results[i];
+    // Later objects overwrite earlier ones where dilated masks overlap, as their flow does.
+    source_instance.setTo(ids[i], masks[i]);
     const uchar src =
         static_cast<uchar>(r.status == ObjectFlowStatus::kFallback ? FlowSource::kObjectFallback
                                                                    : FlowSource::kObjectMatched);
@@ -585,6 +588,7 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
     out.flow.flow *= 1.0 / s;
     cv::resize(flow.valid, out.flow.valid, a.input_size, 0, 0, cv::INTER_NEAREST);
     cv::resize(source, out.source, a.input_size, 0, 0, cv::INTER_NEAREST);
+    cv::resize(source_instance, out.source_instance, a.input_size, 0, 0, cv::INTER_NEAREST);
     cv::resize(confidence, out.confidence, a.input_size, 0, 0, cv::INTER_LINEAR);
     cv::resize(semi_dense.flow, out.objects_semi_dense.flow, a.input_size, 0, 0, cv::INTER_NEAREST);
     out.objects_semi_dense.flow *= 1.0 / s;
@@ -593,6 +597,7 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
   } else {
     out.flow = flow;
     out.source = source;
+    out.source_instance = source_instance;
     out.confidence = confidence;
     out.objects_semi_dense = semi_dense;
   }

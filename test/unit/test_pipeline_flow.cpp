@@ -47,6 +47,18 @@ TEST(FlowPipeline, BeatsZeroFlowByFarOnASyntheticDrive) {
   EXPECT_EQ(r.objects.size(), 1 + p.objects.size());
   EXPECT_EQ(r.confidence.size(), p.image1.size());
   EXPECT_GT(r.seconds.total, 0.0);
+  // Each pixel's source: the instance whose mask it lies in (no erosion here), else the
+  // background; every object pixel's flow came from an object stage.
+  ASSERT_EQ(r.source_instance.type(), CV_16U);
+  ASSERT_EQ(r.source_instance.size(), p.image1.size());
+  cv::Mat ids;
+  p.instance.convertTo(ids, CV_16U);
+  EXPECT_EQ(cv::norm(r.source_instance, ids, cv::NORM_INF), 0.0);
+  ASSERT_GT(cv::countNonZero(ids), 0);
+  const cv::Mat object_stage = (r.source == static_cast<uchar>(sf::FlowSource::kObjectMatched)) |
+                               (r.source == static_cast<uchar>(sf::FlowSource::kObjectFallback)) |
+                               (r.source == static_cast<uchar>(sf::FlowSource::kInterpolated));
+  EXPECT_EQ(cv::countNonZero((ids != 0) & ~object_stage), 0);
 }
 
 TEST(FlowPipeline, StreamingGivesTheSameFlowAsPairs) {

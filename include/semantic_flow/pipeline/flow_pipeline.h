@@ -107,6 +107,10 @@ struct PipelineResult {
   FlowField flow;      // CV_32FC2 at the input size; valid where defined (dense in practice)
   cv::Mat confidence;  // CV_32F in [0, 1]: the aggregated matching probability of the best label
   cv::Mat source;      // CV_8U FlowSource
+  // CV_16U: the part whose stage gave each pixel its flow -- the object's instance id (its mask
+  // after PipelineOptions::mask_erosion_px), 0 = the background. With `source` it says where a
+  // pixel's flow came from (object 7, its fallback matches; the background, interpolated; ...).
+  cv::Mat source_instance;
   std::vector<ObjectReport> objects;  // [0] = background, then the instances by id
   StageTimings seconds;
   EgoPriorUse ego_prior = EgoPriorUse::kNone;  // what the background made of FramePair::ego_prior
