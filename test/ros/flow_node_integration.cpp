@@ -9,6 +9,7 @@
 
 #include <algorithm>
 #include <condition_variable>
+#include <functional>
 #include <map>
 #include <mutex>
 #include <optional>
@@ -116,6 +117,15 @@ class NodeHarness {
     });
     if (!ok) return std::nullopt;
     return *last_objects_;
+  }
+  // The node's latest diagnostics values once `done` holds for them, or nothing.
+  std::optional<std::map<std::string, std::string>> waitDiagnostics(
+      const std::function<bool(const std::map<std::string, std::string>&)>& done, double seconds) {
+    std::unique_lock<std::mutex> lock(mutex_);
+    const bool ok = cv_.wait_for(lock, std::chrono::duration<double>(seconds),
+                                 [&] { return !diagnostics_.empty() && done(diagnostics_); });
+    if (!ok) return std::nullopt;
+    return diagnostics_;
   }
   // Whether a warning (or worse) of the node under test whose text contains `needle` arrived
   // on /rosout, waiting up to `seconds` for it.
@@ -496,6 +506,61 @@ TEST_F(Fixture, BadInputGivesWarningsAndTheNodeRecovers) {
   EXPECT_TRUE(harness->waitWarning("time went back", 5.0));
   const sf::SyntheticPair gt = drive->pair(0);
   EXPECT_NEAR(flAll(gt, *again), expectedFl(gt), 0.5);
+}
+
+TEST_F(Fixture, SizeChangeResetsAndFramesArrivingWhileBusyAreDroppedAndCounted) {
+  // A new image size: the node resets (with a warning) and pairs the new-size frames.
+  const cv::Size half(drive->frame(0).image.cols / 2, drive->frame(0).image.rows / 2);
+  const auto shrink = [&](const sf::SyntheticFrame& f, cv::Mat* image, cv::Mat* ids) {
+    cv::resize(f.image, *image, half, 0, 0, cv::INTER_AREA);
+    cv::resize(f.instance, *ids, half, 0, 0, cv::INTER_NEAREST);
+  };
+  cv::Mat small2, ids2, small3, ids3;
+  shrink(drive->frame(2), &small2, &ids2);
+  shrink(drive->frame(3), &small3, &ids3);
+  harness->publish(small2, enc::BGR8, &ids2, stamp(30));
+  EXPECT_TRUE(harness->waitWarning("image size changed", kWait));
+  ros::WallDuration(0.5).sleep();
+  harness->publish(small3, enc::BGR8, &ids3, stamp(31));
+  const auto small_flow = harness->waitFlow(stamp(30), kWait);
+  ASSERT_TRUE(small_flow) << "no flow after the size change";
+  EXPECT_EQ(static_cast<int>(small_flow->width), half.width);
+  EXPECT_EQ(static_cast<int>(small_flow->height), half.height);
+
+  // Six frames 20 ms apart while a pair takes far longer: the one-slot mailbox keeps the newest
+  // and counts the ones it replaced; nothing queues up.
+  const auto dropped = [](const std::map<std::string, std::string>& d) {
+    const auto it = d.find("frames dropped (busy)");
+    return it == d.end() ? -1L : std::stol(it->second);
+  };
+  const auto before = harness->waitDiagnostics([](const auto&) { return true; }, kWait);
+  ASSERT_TRUE(before) << "no diagnostics";
+  const long dropped_before = dropped(*before);
+  for (int i = 0; i < 6; ++i) {
+    const sf::SyntheticFrame f = drive->frame(i % 2 == 0 ? 4 : 5);
+    harness->publish(f.image, enc::BGR8, &f.instance, stamp(40 + i));
+    ros::WallDuration(0.02).sleep();
+  }
+  const auto after =
+      harness->waitDiagnostics([&](const auto& d) { return dropped(d) > dropped_before; }, kWait);
+  ASSERT_TRUE(after) << "frames that arrived while the node was busy were not counted as dropped";
+  EXPECT_GE(dropped(*after) - dropped_before, 1);
+  // The burst's frames still get processed (the first pairs with a later one).
+  const auto processed = [](const std::map<std::string, std::string>& d) {
+    const auto it = d.find("frames processed");
+    return it == d.end() ? -1L : std::stol(it->second);
+  };
+  EXPECT_TRUE(harness->waitDiagnostics(
+      [&](const auto& d) { return processed(d) > processed(*before); }, kWait))
+      << "no pair of the burst was processed";
+
+  // Back to the start of the drive (time goes back: a reset), as the next test expects: the
+  // node's last frame is frame 1 at stamp(1).
+  const sf::SyntheticFrame f0 = drive->frame(0), f1 = drive->frame(1);
+  harness->publish(f0.image, enc::BGR8, &f0.instance, stamp(0));
+  ros::WallDuration(1.0).sleep();
+  harness->publish(f1.image, enc::BGR8, &f1.instance, stamp(1));
+  ASSERT_TRUE(harness->waitFlow(stamp(0), kWait)) << "no flow after returning to frame 0";
 }
 
 // Runs last: from here on tf knows the camera (the earlier tests check the node without it).
