@@ -157,7 +157,7 @@ class FlowNodelet : public nodelet::Nodelet {
   ros::Timer diagnostics_timer_;
   std::mutex connect_mutex_;
   bool subscribed_ = false;
-  bool tcmalloc_ = false;  // the process's malloc is tcmalloc (see tcmallocIsTheAllocator)
+  bool glibc_malloc_ = false;  // the process allocates with glibc's malloc (mallocIsGlibcs)
 
   // Input state (callback threads).
   std::mutex input_mutex_;
@@ -231,17 +231,18 @@ bool identicalImages(const cv::Mat& a, const cv::Mat& b) {
   return true;
 }
 
-// Whether the process's malloc is tcmalloc's. This library links tcmalloc, but a manager that
-// did not preload it resolved malloc to glibc's before the nodelet was loaded: tcmalloc is then
-// mapped but unused, and the pipeline's large buffers (60 MB feature maps at half scale, the
-// network's activations) page-fault afresh on every frame. Measured on the demo drive at
-// 1242x375: 2.0-2.1 s per frame with glibc against 1.6 s with tcmalloc, the same flow.
-bool tcmallocIsTheAllocator() {
-  void* tc = dlopen("libtcmalloc_minimal.so.4", RTLD_LAZY | RTLD_NOLOAD);
-  if (!tc) return false;
-  const bool active = dlsym(tc, "malloc") == dlsym(RTLD_DEFAULT, "malloc");
-  dlclose(tc);
-  return active;
+// Whether the process allocates with glibc's malloc. This library links tcmalloc, but a
+// manager that did not preload it resolved malloc to glibc's before the nodelet was loaded:
+// tcmalloc is then mapped but unused, and the pipeline's large buffers (60 MB feature maps at
+// half scale, the network's activations) page-fault afresh on every frame. Measured on the demo
+// drive at 1242x375: 2.0-2.1 s per frame with glibc against 1.6 s with tcmalloc, the same flow.
+// Any other allocator (tcmalloc, full or minimal, jemalloc) is taken as fine.
+bool mallocIsGlibcs() {
+  void* libc = dlopen("libc.so.6", RTLD_LAZY | RTLD_NOLOAD);
+  if (!libc) return false;
+  const bool glibc = dlsym(libc, "malloc") == dlsym(RTLD_DEFAULT, "malloc");
+  dlclose(libc);
+  return glibc;
 }
 
 }  // namespace
@@ -271,8 +272,8 @@ void FlowNodelet::onInit() {
   pnh.param("max_cloud_depth", max_cloud_depth_, 80.0);
   pnh.param("cloud_stride", cloud_stride_, 2);
   pnh.param("marker_size", marker_size_, 2.0);
-  tcmalloc_ = tcmallocIsTheAllocator();
-  if (!tcmalloc_) {
+  glibc_malloc_ = mallocIsGlibcs();
+  if (glibc_malloc_) {
     NODELET_WARN(
         "this process allocates with glibc's malloc: the pipeline runs ~25 %% slower per frame. "
         "Start the nodelet manager with LD_PRELOAD=libtcmalloc_minimal.so.4 (semantic_flow.launch "
@@ -823,7 +824,8 @@ void FlowNodelet::diagnose(diagnostic_updater::DiagnosticStatusWrapper& stat) {
   stat.add("frames dropped (busy)", frames_dropped_);
   stat.add("frames rejected (bad input)", frames_rejected_);
   stat.add("errors", errors_);
-  stat.add("allocator", tcmalloc_ ? "tcmalloc" : "glibc malloc (~25 % slower: preload tcmalloc)");
+  stat.add("allocator",
+           glibc_malloc_ ? "glibc malloc (~25 % slower: preload tcmalloc)" : "not glibc's (ok)");
   stat.add("seconds features", last_timings_.features);
   stat.add("seconds matching", last_timings_.matching);
   stat.add("seconds background", last_timings_.background);
