@@ -19,6 +19,8 @@ namespace semantic_flow {
 namespace {
 
 constexpr int kSampleSize = 8;
+// Most matches the 5-point RANSAC sees (see estimateEssential).
+constexpr size_t kMaxEssentialRansacMatches = 20000;
 
 struct Matches {
   std::vector<Eigen::Vector2d> p1, p2;
@@ -379,8 +381,26 @@ EssentialFit estimateEssential(const std::vector<cv::Point2f>& p1,
   if (!precheck(m, o, &fit)) return fit;
   const cv::Mat Kcv = toCv(K);
   cv::Mat mask;
-  const cv::Mat Es = cv::findEssentialMat(p1, p2, Kcv, cv::USAC_ACCURATE, o.confidence,
-                                          o.inlier_threshold_px, mask);
+  // OpenCV 4.6's USAC throws std::bad_alloc on very large inputs (51871 matches of a near
+  // object at full resolution did), and its 5-point hypotheses gain nothing from that many:
+  // above kMaxEssentialRansacMatches a fixed random subset (the options' seed) runs it. The
+  // candidates are still ranked, scored and refined on all matches below.
+  std::vector<cv::Point2f> r1, r2;
+  const bool subset = p1.size() > kMaxEssentialRansacMatches;
+  if (subset) {
+    std::vector<size_t> idx(p1.size());
+    std::iota(idx.begin(), idx.end(), size_t{0});
+    std::mt19937_64 rng(o.seed);
+    std::shuffle(idx.begin(), idx.end(), rng);
+    idx.resize(kMaxEssentialRansacMatches);
+    for (size_t i : idx) {
+      r1.push_back(p1[i]);
+      r2.push_back(p2[i]);
+    }
+  }
+  const cv::Mat Es =
+      cv::findEssentialMat(subset ? r1 : p1, subset ? r2 : p2, Kcv, cv::USAC_ACCURATE, o.confidence,
+                           o.inlier_threshold_px, mask);
   if (Es.empty() || Es.rows % 3 != 0) {
     fit.status = FitStatus::Degenerate;
     fit.reason = "degenerate: the 5-point RANSAC found no essential matrix";

@@ -148,6 +148,23 @@ TEST(FundamentalEstimation, EssentialPathAndConversions) {
   EXPECT_NEAR(svd.singularValues()(2), 0, 1e-9);
 }
 
+TEST(FundamentalEstimation, EssentialFromTensOfThousandsOfMatches) {
+  // A near object at full resolution gives ~50k matches; OpenCV 4.6's USAC threw
+  // std::bad_alloc on such inputs. The 5-point RANSAC now sees a fixed subset of them; the
+  // result is still scored on all.
+  const Eigen::Matrix3d K = kittiK();
+  const TwoViews tv = makeViews(K, kR, kT, 60000, 0.3, 0.3, 31);
+  EssentialFit fit;
+  ASSERT_NO_THROW(fit = estimateEssential(tv.p1, tv.p2, K));
+  ASSERT_TRUE(fit.ok()) << fit.reason;
+  EXPECT_EQ(fit.inliers.size(), tv.p1.size());
+  EXPECT_GT(fit.t.dot(kT.normalized()), 0.999);
+  EXPECT_LT(medianTrueError(fit.F, tv), 0.3);
+  // Deterministic for the options' seed.
+  const EssentialFit again = estimateEssential(tv.p1, tv.p2, K);
+  EXPECT_EQ(signFreeDiff(again.E, fit.E), 0.0);
+}
+
 TEST(FundamentalEstimation, EssentialRefinementFitsTheTruthBetter) {
   // OpenCV's 5-point RANSAC result refined on its matches (refineMotion) against the raw one.
   const Eigen::Matrix3d K = kittiK();
