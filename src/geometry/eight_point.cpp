@@ -17,7 +17,7 @@ namespace semantic_flow {
 
 namespace {
 
-constexpr int kSampleSize = 8;
+constexpr int kSampleSize = kEightPointMinimalSample;
 
 // Hartley's normalisation: centroid to the origin, mean distance sqrt(2).
 Eigen::Matrix3d normalizer(const std::vector<Eigen::Vector2d>& p) {

@@ -18,7 +18,7 @@ namespace semantic_flow {
 
 namespace {
 
-constexpr int kSampleSize = 8;
+constexpr int kSampleSize = kEightPointMinimalSample;
 // Most matches the 5-point RANSAC sees (see estimateEssential).
 constexpr size_t kMaxEssentialRansacMatches = 20000;
 
@@ -113,6 +113,17 @@ bool precheck(const Matches& m, const FundamentalOptions& o, EpipolarFit* fit) {
     return false;
   }
   return true;
+}
+
+// Indices 0..n-1, or, when n > max_size, a random max_size of them (rng advances only then).
+std::vector<size_t> randomSubset(size_t n, size_t max_size, std::mt19937_64& rng) {
+  std::vector<size_t> idx(n);
+  std::iota(idx.begin(), idx.end(), size_t{0});
+  if (n > max_size) {
+    std::shuffle(idx.begin(), idx.end(), rng);
+    idx.resize(max_size);
+  }
+  return idx;
 }
 
 // Draws kSampleSize distinct indices of [0, n).
@@ -280,13 +291,8 @@ EpipolarFit estimateFundamental(const std::vector<cv::Point2f>& p1_in,
   std::mt19937_64 rng(o.seed);
 
   // A fixed random subset ranks the hypotheses (all matches when small enough).
-  std::vector<size_t> all(n);
-  std::iota(all.begin(), all.end(), size_t{0});
-  std::vector<size_t> scoring = all;
-  if (o.max_scoring_matches > 0 && n > static_cast<size_t>(o.max_scoring_matches)) {
-    std::shuffle(scoring.begin(), scoring.end(), rng);
-    scoring.resize(static_cast<size_t>(o.max_scoring_matches));
-  }
+  const std::vector<size_t> scoring = randomSubset(
+      n, o.max_scoring_matches > 0 ? static_cast<size_t>(o.max_scoring_matches) : n, rng);
   std::vector<Eigen::Vector2d> s1, s2, h1(kSampleSize), h2(kSampleSize);
   toSubset(m, scoring, &s1, &s2);
   const double thr2 = o.inlier_threshold_px * o.inlier_threshold_px;
@@ -388,12 +394,8 @@ EssentialFit estimateEssential(const std::vector<cv::Point2f>& p1,
   std::vector<cv::Point2f> r1, r2;
   const bool subset = p1.size() > kMaxEssentialRansacMatches;
   if (subset) {
-    std::vector<size_t> idx(p1.size());
-    std::iota(idx.begin(), idx.end(), size_t{0});
     std::mt19937_64 rng(o.seed);
-    std::shuffle(idx.begin(), idx.end(), rng);
-    idx.resize(kMaxEssentialRansacMatches);
-    for (size_t i : idx) {
+    for (size_t i : randomSubset(p1.size(), kMaxEssentialRansacMatches, rng)) {
       r1.push_back(p1[i]);
       r2.push_back(p2[i]);
     }

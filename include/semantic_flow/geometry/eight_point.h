@@ -7,6 +7,10 @@
 
 namespace semantic_flow {
 
+// The minimal sample: eightPoint takes its QR solver at exactly this many matches (RANSAC's
+// hypotheses in estimateFundamental).
+inline constexpr int kEightPointMinimalSample = 8;
+
 // On the given matches (8 or more, least squares beyond): Hartley normalisation, null vector,
 // rank 2 enforced, unit Frobenius norm. Returns false (and leaves F untouched) when the matches
 // do not determine F (null space of dimension > 1, e.g. collinear or repeated points). Exactly
