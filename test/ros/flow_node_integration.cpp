@@ -529,30 +529,36 @@ TEST_F(Fixture, SizeChangeResetsAndFramesArrivingWhileBusyAreDroppedAndCounted) 
 
   // Six frames 20 ms apart while a pair takes far longer: the one-slot mailbox keeps the newest
   // and counts the ones it replaced; nothing queues up.
-  const auto dropped = [](const std::map<std::string, std::string>& d) {
-    const auto it = d.find("frames dropped (busy)");
+  // A diagnostics counter, -1 while it is missing.
+  const auto counter = [](const std::map<std::string, std::string>& d, const char* key) {
+    const auto it = d.find(key);
     return it == d.end() ? -1L : std::stol(it->second);
   };
+  const auto received = [&](const auto& d) { return counter(d, "frames received"); };
+  const auto dropped = [&](const auto& d) { return counter(d, "frames dropped (busy)"); };
+  const auto processed = [&](const auto& d) { return counter(d, "frames processed"); };
+  // The small pair's count is in /diagnostics (1 Hz) once a newer message came.
+  ros::WallDuration(1.5).sleep();
   const auto before = harness->waitDiagnostics([](const auto&) { return true; }, kWait);
   ASSERT_TRUE(before) << "no diagnostics";
-  const long dropped_before = dropped(*before);
   for (int i = 0; i < 6; ++i) {
     const sf::SyntheticFrame f = drive->frame(i % 2 == 0 ? 4 : 5);
     harness->publish(f.image, enc::BGR8, &f.instance, stamp(40 + i));
     ros::WallDuration(0.02).sleep();
   }
-  const auto after =
-      harness->waitDiagnostics([&](const auto& d) { return dropped(d) > dropped_before; }, kWait);
-  ASSERT_TRUE(after) << "frames that arrived while the node was busy were not counted as dropped";
-  EXPECT_GE(dropped(*after) - dropped_before, 1);
-  // The burst's frames still get processed (the first pairs with a later one).
-  const auto processed = [](const std::map<std::string, std::string>& d) {
-    const auto it = d.find("frames processed");
-    return it == d.end() ? -1L : std::stol(it->second);
-  };
-  EXPECT_TRUE(harness->waitDiagnostics(
-      [&](const auto& d) { return processed(d) > processed(*before); }, kWait))
-      << "no pair of the burst was processed";
+  ros::WallDuration(0.5).sleep();  // every frame of the burst has reached the node
+  // Idle again: every frame the node took has been processed. The burst's first frame has no
+  // pair (the size changed back), so the pairs are the frames taken minus one.
+  const auto idle = harness->waitDiagnostics(
+      [&](const auto& d) {
+        const long taken = (received(d) - received(*before)) - (dropped(d) - dropped(*before));
+        return taken >= 1 && processed(d) - processed(*before) >= taken - 1;
+      },
+      kWait);
+  ASSERT_TRUE(idle) << "the node did not finish the burst";
+  EXPECT_GE(dropped(*idle) - dropped(*before), 1)
+      << "frames that arrived while the node was busy were not counted as dropped";
+  EXPECT_GE(processed(*idle) - processed(*before), 1) << "no pair of the burst was processed";
 
   // Back to the start of the drive (time goes back: a reset), as the next test expects: the
   // node's last frame is frame 1 at stamp(1).
