@@ -128,13 +128,19 @@ class NodeHarness {
     return diagnostics_;
   }
   // Whether a warning (or worse) of the node under test whose text contains `needle` arrived
-  // on /rosout, waiting up to `seconds` for it.
+  // on /rosout, waiting up to `seconds` for it. The warning found is consumed, so a second
+  // check for the same text needs a new warning.
   bool waitWarning(const std::string& needle, double seconds) {
     std::unique_lock<std::mutex> lock(mutex_);
-    return cv_.wait_for(lock, std::chrono::duration<double>(seconds), [&] {
-      return std::any_of(warnings_.begin(), warnings_.end(),
-                         [&](const std::string& w) { return w.find(needle) != std::string::npos; });
+    auto found = warnings_.end();
+    const bool ok = cv_.wait_for(lock, std::chrono::duration<double>(seconds), [&] {
+      found = std::find_if(warnings_.begin(), warnings_.end(), [&](const std::string& w) {
+        return w.find(needle) != std::string::npos;
+      });
+      return found != warnings_.end();
     });
+    if (ok) warnings_.erase(found);
+    return ok;
   }
   int flowsReceived() {
     std::lock_guard<std::mutex> lock(mutex_);
@@ -529,6 +535,7 @@ TEST_F(Fixture, SizeChangeResetsAndFramesArrivingWhileBusyAreDroppedAndCounted) 
 
   // Six frames 20 ms apart while a pair takes far longer: the one-slot mailbox keeps the newest
   // and counts the ones it replaced; nothing queues up.
+
   // A diagnostics counter, -1 while it is missing.
   const auto counter = [](const std::map<std::string, std::string>& d, const char* key) {
     const auto it = d.find(key);
