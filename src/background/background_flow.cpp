@@ -159,7 +159,29 @@ bool fitLine(const std::vector<double>& d, const std::vector<double>& w, double 
   return true;
 }
 
+// omega = a * delta: a is the median of omega / delta over the samples at least 1 px from the
+// epipole (closer, the ratio is ill-conditioned). False with fewer than min_samples of them.
+bool fitProportional(const std::vector<double>& d, const std::vector<double>& w, int min_samples,
+                     double* a, std::vector<double>& ratios) {
+  ratios.clear();
+  for (size_t i = 0; i < d.size(); ++i)
+    if (d[i] >= 1.0) ratios.push_back(w[i] / d[i]);
+  if (ratios.empty() || static_cast<int>(ratios.size()) < min_samples) return false;
+  *a = percentile(ratios, 0.5);
+  return true;
+}
+
 }  // namespace
+
+ExtrapolationModel parseExtrapolationModel(const std::string& name) {
+  if (name == "proportional") return ExtrapolationModel::kProportional;
+  if (name == "affine") return ExtrapolationModel::kAffine;
+  throw Error("extrapolation model must be proportional or affine (got '" + name + "')");
+}
+
+const char* toString(ExtrapolationModel m) {
+  return m == ExtrapolationModel::kProportional ? "proportional" : "affine";
+}
 
 BackgroundGeometry estimateBackgroundGeometry(const cv::Mat& image1, const cv::Mat& image2,
                                               const cv::Mat& foreground, const Eigen::Matrix3d& K,
@@ -307,7 +329,7 @@ cv::Mat extrapolateOmega(const cv::Mat& omega, const cv::Mat& delta, const cv::M
   std::vector<int> counts(static_cast<size_t>(omega.rows), 0);
   const int W = omega.cols, H = omega.rows;
   cv::parallel_for_(cv::Range(0, H), [&](const cv::Range& r) {
-    std::vector<double> ds, ws;
+    std::vector<double> ds, ws, ratios;
     for (int y = r.start; y < r.end; ++y) {
       for (int x = 0; x < W; ++x) {
         if (!background.at<uchar>(y, x) || std::isfinite(omega.at<float>(y, x))) continue;
@@ -338,7 +360,11 @@ cv::Mat extrapolateOmega(const cv::Mat& omega, const cv::Mat& delta, const cv::M
         }
         if (static_cast<int>(ds.size()) < o.min_samples) continue;
         double a = 0, b = 0;
-        if (!fitLine(ds, ws, o.min_spread_px, &a, &b)) continue;
+        if (o.model == ExtrapolationModel::kProportional) {
+          if (!fitProportional(ds, ws, o.min_samples, &a, ratios)) continue;
+        } else if (!fitLine(ds, ws, o.min_spread_px, &a, &b)) {
+          continue;
+        }
         const double w = std::clamp(a * dp + b, static_cast<double>(o.omega_min),
                                     static_cast<double>(o.omega_max));
         out.at<float>(y, x) = static_cast<float>(w);
@@ -640,6 +666,7 @@ BackgroundFlowResult estimateBackgroundFlow(
   eo.samples = o.extrapolation_samples;
   eo.min_samples = o.extrapolation_min_samples;
   eo.min_spread_px = o.extrapolation_min_spread_px;
+  eo.model = o.extrapolation_model;
   eo.omega_min = r.omega_labels.front();
   eo.omega_max = r.omega_labels.back();
   r.omega_extrapolated =

@@ -169,4 +169,35 @@ FlowErrorSummary evaluateFlow(const FlowField& gt, const FlowField& estimate,
   return s;
 }
 
+std::vector<FlowErrorCounts> evaluateFlowByLabel(const FlowField& gt, const FlowField& estimate,
+                                                 const cv::Mat& labels) {
+  checkFlow(gt, "ground truth");
+  checkFlow(estimate, "estimate");
+  if (gt.size() != estimate.size() || labels.size() != gt.size() || labels.type() != CV_8UC1) {
+    throw Error(
+        "evaluateFlowByLabel: estimate and labels (CV_8U) must have the ground truth's size " +
+        sizeText(gt.size()));
+  }
+  const FlowField filled = interpolateBackground(estimate);
+  std::vector<FlowErrorCounts> out;
+  for (int y = 0; y < gt.flow.rows; ++y) {
+    const auto* g = gt.flow.ptr<cv::Vec2f>(y);
+    const auto* gm = gt.valid.ptr<uint8_t>(y);
+    const auto* e = filled.flow.ptr<cv::Vec2f>(y);
+    const auto* em = estimate.valid.ptr<uint8_t>(y);
+    const auto* l = labels.ptr<uint8_t>(y);
+    for (int x = 0; x < gt.flow.cols; ++x) {
+      if (!gm[x]) continue;
+      if (l[x] >= out.size()) out.resize(l[x] + 1u);
+      const float du = g[x][0] - e[x][0], dv = g[x][1] - e[x][1];
+      FlowErrorCounts& c = out[l[x]];
+      ++c.gt_pixels;
+      c.outliers += isFlOutlier(du, dv, g[x][0], g[x][1]) ? 1 : 0;
+      c.epe_sum += std::sqrt(du * du + dv * dv);
+      c.est_pixels += em[x] ? 1 : 0;
+    }
+  }
+  return out;
+}
+
 }  // namespace semantic_flow

@@ -113,6 +113,9 @@ void addPipelineArguments(CliArgs& args) {
               std::to_string(d.background.planes.superpixel_size))
       .option("extrapolation-samples", "N", "vz-ratio samples towards the epipole (paper: 50)",
               false, std::to_string(d.background.extrapolation_samples))
+      .option("extrapolation-model", "proportional|affine",
+              "missing vz-ratios from omega = a delta (the paper) or a line a delta + b", false,
+              toString(d.background.extrapolation_model))
       .option("object-min-threshold", "PX",
               "objects' RANSAC threshold at least this many input-image pixels (0 = off)", false,
               std::to_string(d.object_min_threshold_input_px))
@@ -183,6 +186,7 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   o.mask_erosion_px = args.getInt("mask-erosion");
   o.background.planes.superpixel_size = args.getInt("superpixel-size");
   o.background.extrapolation_samples = args.getInt("extrapolation-samples");
+  o.background.extrapolation_model = parseExtrapolationModel(args.get("extrapolation-model"));
   o.object_scales = parseScales(args.get("object-scales"));
   o.object_planes = twoWayChoice(args, "object-fill", "planes", "epic");
   o.object.disparity_margin_px = static_cast<float>(args.getDouble("disparity-margin"));

@@ -554,6 +554,13 @@ void FlowNodelet::configCb(SemanticFlowConfig& c, uint32_t) {
   o.mask_erosion_px = c.mask_erosion_px;
   o.background.planes.superpixel_size = c.superpixel_size;
   o.background.extrapolation_samples = c.extrapolation_samples;
+  try {
+    o.background.extrapolation_model = parseExtrapolationModel(c.extrapolation_model);
+  } catch (const Error& e) {
+    ROS_WARN("semantic_flow: %s; using proportional", e.what());
+    c.extrapolation_model = "proportional";
+    o.background.extrapolation_model = ExtrapolationModel::kProportional;
+  }
   o.sift_at_input_resolution = c.sift_at_input_resolution;
   try {
     o.background.geometry = parseBackgroundGeometry(c.background_geometry);

@@ -1,5 +1,6 @@
 // sf_eval: scores flow results against a KITTI-layout set with the KITTI 2015 Fl metric
 // (eval/flow_metrics.h), pooled over all pairs, separately for noc and occ ground truth.
+#include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <filesystem>
@@ -18,6 +19,7 @@
 #include "semantic_flow/io/flow_io.h"
 #include "semantic_flow/io/kitti_layout.h"
 #include "semantic_flow/io/mask_io.h"
+#include "semantic_flow/pipeline/flow_pipeline.h"
 
 namespace sf = semantic_flow;
 namespace fs = std::filesystem;
@@ -83,6 +85,56 @@ void printTable(const std::vector<Row>& rows) {
       "pooled; EPE in px; density: %% of gt pixels with an estimate before filling\n");
 }
 
+// Fl per FlowSource, pooled: noc and occ counts per source; occluded-only = occ - noc (the same
+// filled estimate is scored against both, and noc pixels are a subset of occ pixels).
+struct BySource {
+  std::vector<sf::FlowErrorCounts> noc, occ;
+  int pairs = 0;
+
+  static void pool(std::vector<sf::FlowErrorCounts>& into,
+                   const std::vector<sf::FlowErrorCounts>& add) {
+    if (add.size() > into.size()) into.resize(add.size());
+    for (size_t i = 0; i < add.size(); ++i) into[i].add(add[i]);
+  }
+
+  void add(const std::string& dir, const std::string& id, const sf::FlowField& gt_noc,
+           const sf::FlowField& gt_occ, const sf::FlowField& est) {
+    const fs::path file = fs::path(dir) / (id + "_10_source.png");
+    const cv::Mat src = cv::imread(file.string(), cv::IMREAD_UNCHANGED);
+    if (src.empty() || src.type() != CV_8UC1) {
+      throw sf::Error("--by-source: cannot read " + file.string() +
+                      " as an 8-bit source map (sf_run writes it)");
+    }
+    if (!gt_noc.empty()) pool(noc, sf::evaluateFlowByLabel(gt_noc, est, src));
+    if (!gt_occ.empty()) pool(occ, sf::evaluateFlowByLabel(gt_occ, est, src));
+    ++pairs;
+  }
+
+  void print() const {
+    long long total = 0;
+    for (const auto& c : occ) total += c.gt_pixels;
+    std::printf("\nby source (%d pairs): share of occ gt pixels, Fl noc / occluded-only / occ\n",
+                pairs);
+    std::printf("%-20s %8s %8s %8s %8s %8s\n", "source", "share", "Fl-noc", "Fl-occl", "Fl-occ",
+                "EPE-occ");
+    const size_t n = std::max(noc.size(), occ.size());
+    for (size_t i = 0; i < n; ++i) {
+      const sf::FlowErrorCounts o = i < occ.size() ? occ[i] : sf::FlowErrorCounts{};
+      const sf::FlowErrorCounts c = i < noc.size() ? noc[i] : sf::FlowErrorCounts{};
+      if (o.gt_pixels == 0 && c.gt_pixels == 0) continue;
+      sf::FlowErrorCounts occluded = o;
+      occluded.gt_pixels -= c.gt_pixels;
+      occluded.outliers -= c.outliers;
+      occluded.epe_sum -= c.epe_sum;
+      occluded.est_pixels -= c.est_pixels;
+      std::printf("%-20s %8s %8s %8s %8s %8s\n", sf::toString(static_cast<sf::FlowSource>(i)),
+                  pct(total ? 100.0 * o.gt_pixels / total : NAN).c_str(), pct(c.fl()).c_str(),
+                  pct(occluded.gt_pixels > 0 ? occluded.fl() : NAN).c_str(), pct(o.fl()).c_str(),
+                  pct(o.epe()).c_str());
+    }
+  }
+};
+
 int run(int argc, char** argv) {
   sf::CliArgs args("sf_eval",
                    "Scores flow results (RESULT_DIR/<id>_10.png KITTI flow PNG, or <id>_10.flo) "
@@ -91,7 +143,10 @@ int run(int argc, char** argv) {
       .option("result", "RESULT_DIR", "folder with <id>_10.png or <id>_10.flo per pair", true)
       .flag("per-image", "also print one line per pair and ground-truth kind")
       .option("errors", "OUT_DIR", "write KITTI-style error images OUT_DIR/<id>_10_err.png")
-      .option("json", "FILE", "also write the table (and per-image figures) as JSON");
+      .option("json", "FILE", "also write the table (and per-image figures) as JSON")
+      .flag("by-source",
+            "also split Fl by where each pixel's flow came from (RESULT_DIR/<id>_10_source.png "
+            "as sf_run writes it): noc pixels, occluded-only pixels (occ minus noc) and all occ");
   if (!args.parse(argc, argv)) return 0;
   const std::string gt_dir = args.get("gt"), result_dir = args.get("result");
   const bool per_image = args.getFlag("per-image");
@@ -104,6 +159,8 @@ int run(int argc, char** argv) {
     if (ec) throw sf::Error("cannot create " + errors_dir + ": " + ec.message());
   }
 
+  const bool by_source = args.getFlag("by-source");
+  BySource sources;
   Row noc, occ;
   noc.name = "noc";
   occ.name = "occ";
@@ -133,6 +190,7 @@ int run(int argc, char** argv) {
         ++row->pairs;
         images.push_back({pair.id, row->name, s, !obj.empty()});
       }
+      if (by_source) sources.add(result_dir, pair.id, gt_noc, gt_occ, est);
       if (!errors_dir.empty()) {
         const cv::Mat img = gt_occ.empty() ? sf::flowErrorImage(gt_noc, est)
                                            : sf::flowErrorImage(gt_occ, gt_noc, est);
@@ -162,6 +220,7 @@ int run(int argc, char** argv) {
     }
   }
   printTable(rows);
+  if (by_source) sources.print();
 
   if (args.has("json")) {
     nlohmann::json j;

@@ -1,12 +1,13 @@
 // sf_run: the semantic_flow pipeline on every pair of a KITTI-layout folder.
 // For each image_2/<id>_10.png, <id>_11.png writes OUT/<id>_10.png (KITTI flow PNG, dense),
-// OUT/<id>_10_color.png (Middlebury wheel) and OUT/<id>_10.json (per-object F, status, inliers,
-// epipole, per-stage seconds). Masks come from instance/ (or obj_map/) when present, K from
-// calib/ when present (otherwise K is assumed from the image size).
-// With --sequence DIR instead (a KITTI-odometry-style clip: image_2/ or image_0/ frames in name
-// order, optional instance/<frame name> masks and calib.txt), the frames are streamed through the
-// pipeline as the node does (each frame's features computed once) and the flow of frames i -> i+1
-// is written as OUT/<frame i's name>_10.*: the per-frame seconds are then the node's.
+// OUT/<id>_10_color.png (Middlebury wheel), OUT/<id>_10_source.png (each pixel's FlowSource) and
+// OUT/<id>_10.json (per-object F, status, inliers, epipole, per-stage seconds). Masks come from
+// instance/ (or obj_map/) when present, K from calib/ when present (otherwise K is assumed from the
+// image size). With --sequence DIR instead (a KITTI-odometry-style clip: image_2/ or image_0/
+// frames in name order, optional instance/<frame name> masks and calib.txt), the frames are
+// streamed through the pipeline as the node does (each frame's features computed once) and the flow
+// of frames i -> i+1 is written as OUT/<frame i's name>_10.*: the per-frame seconds are then the
+// node's.
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
@@ -74,12 +75,15 @@ cv::Mat readMasks(const sf::KittiPair& p, const std::string& mode) {
   throw sf::Error("--masks must be instance, obj_map or none (got '" + mode + "')");
 }
 
-// Writes the result of one pair as OUT/<name>_10.{png,json}, <name>_10_color.png and prints its
-// line.
+// Writes the result of one pair as OUT/<name>_10.{png,json}, <name>_10_color.png,
+// <name>_10_source.png and prints its line.
 void writeResult(const sf::PipelineResult& r, const fs::path& out_dir, const std::string& name) {
   const fs::path out = out_dir / (name + "_10");
   sf::writeKittiFlow(out.string() + ".png", r.flow);
   cv::imwrite(out.string() + "_color.png", sf::flowToColor(r.flow));
+  // Where each pixel's flow came from (FlowSource values, 8-bit): `sf_eval --by-source` splits
+  // the error by it.
+  if (!r.source.empty()) cv::imwrite(out.string() + "_source.png", r.source);
   std::ofstream(out.string() + ".json") << reportJson(r).dump(2) << "\n";
   int ok = 0, fallback = 0;
   for (size_t i = 1; i < r.objects.size(); ++i) {

@@ -195,7 +195,15 @@ TEST(BackgroundFlow, OmegaFlowOmegaRoundTripOnExactGeometry) {
   EXPECT_LT(worst_omega, 0.05);  // flow -> omega inverts it
 }
 
-TEST(BackgroundFlow, ExtrapolationRecoversAPlane) {
+// The road of the street scene with the pixels that leave the view when driving forward (the
+// bottom rows and the bottom-left corner) removed, a "car" in the middle whose garbage omega the
+// extrapolation must skip, and the extrapolation's mean / worst disparity error (px) on them.
+struct ExtrapolationCase {
+  double mean = 0, worst = 0;
+  int n = 0, filled = 0;
+  bool all_finite = true, measured_kept = true;
+};
+ExtrapolationCase extrapolateRoad(sf::ExtrapolationModel model, double noise_px) {
   const Street s(forwardDrive());
   const sf::EpipolarLineField field(s.F(), s.size, s.K);
   const cv::Mat truth = s.omegaMap();
@@ -204,9 +212,7 @@ TEST(BackgroundFlow, ExtrapolationRecoversAPlane) {
     for (int x = 0; x < s.size.width; ++x)
       delta.at<float>(y, x) = static_cast<float>(field.delta(Eigen::Vector2d(x, y)));
   // The road only (y > horizon + 10, 1 m or more from the walls: next to a wall the segment to
-  // the epipole runs along the wall's foot, with too few road samples); remove the bottom rows and
-  // the bottom-left corner -- what leaves the view when driving forward -- and a "car" in the
-  // middle, which the extrapolation must skip (foreground, its omega is garbage).
+  // the epipole runs along the wall's foot, with too few road samples).
   cv::Mat road = cv::Mat::zeros(s.size, CV_8U);
   for (int y = 70; y < s.size.height; ++y)
     for (int x = 0; x < s.size.width; ++x)
@@ -214,6 +220,22 @@ TEST(BackgroundFlow, ExtrapolationRecoversAPlane) {
           std::abs(s.hit1(x, y).y() - 1.5) < 1e-9 && std::abs(s.hit1(x, y).x()) < 4 ? 255 : 0;
   cv::Mat omega(s.size, CV_32F, cv::Scalar(std::nanf("")));
   truth.copyTo(omega, road);
+  // Measurement noise as a disparity error of noise_px (sigma), constant over 8x8 blocks as
+  // SGM's errors come in patches, fixed seed; the blocks beyond 1.15 sigma (a quarter) are
+  // gross errors, four times that.
+  cv::RNG rng(7);
+  cv::Mat block_noise(s.size.height / 8 + 1, s.size.width / 8 + 1, CV_64F);
+  rng.fill(block_noise, cv::RNG::NORMAL, 0.0, noise_px);
+  for (int y = 0; y < s.size.height && noise_px > 0; ++y) {
+    for (int x = 0; x < s.size.width; ++x) {
+      float& w = omega.at<float>(y, x);
+      if (!std::isfinite(w)) continue;
+      const double d = delta.at<float>(y, x);
+      const double e = block_noise.at<double>(y / 8, x / 8);
+      const double gross = std::abs(e) > 1.15 * noise_px ? 4.0 * e : e;
+      w = static_cast<float>(sf::omegaFromDisparity(d, sf::disparityFromOmega(d, w) + gross));
+    }
+  }
   cv::Mat missing = cv::Mat::zeros(s.size, CV_8U);
   missing(cv::Rect(0, 100, s.size.width, 20)).setTo(255);
   missing(cv::Rect(0, 80, 90, 40)).setTo(255);
@@ -223,11 +245,11 @@ TEST(BackgroundFlow, ExtrapolationRecoversAPlane) {
   omega(cv::Rect(150, 85, 40, 12)).setTo(0.9f);  // foreground: must not be used
   const Eigen::Vector3d e1 = sf::epipoles(s.F()).e1;
   sf::ExtrapolationOptions o;
-  int filled = 0;
+  o.model = model;
+  ExtrapolationCase c;
   const cv::Mat out =
-      sf::extrapolateOmega(omega, delta, background, e1.head<2>() / e1.z(), o, &filled);
-  int n = 0;
-  double worst = 0, sum = 0;
+      sf::extrapolateOmega(omega, delta, background, e1.head<2>() / e1.z(), o, &c.filled);
+  double sum = 0;
   for (int y = 0; y < s.size.height; ++y) {
     for (int x = 0; x < s.size.width; ++x) {
       // Pixels within 0.5 m of the region's side edges may have too few samples on their
@@ -236,24 +258,57 @@ TEST(BackgroundFlow, ExtrapolationRecoversAPlane) {
           std::abs(s.hit1(x, y).x()) > 3.5) {
         continue;
       }
-      ++n;
-      ASSERT_TRUE(std::isfinite(out.at<float>(y, x))) << x << "," << y;
-      // Error as disparity in pixels.
+      ++c.n;
+      if (!std::isfinite(out.at<float>(y, x))) {
+        c.all_finite = false;
+        continue;
+      }
       const double w = out.at<float>(y, x), t = truth.at<float>(y, x), d = delta.at<float>(y, x);
       const double e = std::abs(sf::disparityFromOmega(d, w) - sf::disparityFromOmega(d, t));
-      worst = std::max(worst, e);
+      c.worst = std::max(c.worst, e);
       sum += e;
     }
   }
-  EXPECT_GE(filled, n);
-  EXPECT_GT(n, 2000);
-  // A plane's omega is affine in delta along each line; what remains is the samples' rounding
-  // to pixels off the exact line (up to 0.5 px across it), amplified by extrapolating over
-  // tens of pixels.
-  EXPECT_LT(sum / n, 0.15);
-  EXPECT_LT(worst, 1.0);
-  // Measured pixels are kept.
-  EXPECT_EQ(out.at<float>(75, 200), truth.at<float>(75, 200));
+  c.mean = c.n ? sum / c.n : 0;
+  c.measured_kept = out.at<float>(75, 200) == omega.at<float>(75, 200);
+  return c;
+}
+
+TEST(BackgroundFlow, ExtrapolationRecoversAPlane) {
+  for (const auto model :
+       {sf::ExtrapolationModel::kAffine, sf::ExtrapolationModel::kProportional}) {
+    SCOPED_TRACE(sf::toString(model));
+    const ExtrapolationCase c = extrapolateRoad(model, 0.0);
+    EXPECT_TRUE(c.all_finite);
+    EXPECT_GE(c.filled, c.n);
+    EXPECT_GT(c.n, 2000);
+    EXPECT_TRUE(c.measured_kept);
+    if (model == sf::ExtrapolationModel::kAffine) {
+      // A plane's omega is affine in delta along each line; what remains is the samples'
+      // rounding to pixels off the exact line (up to 0.5 px across it), amplified by
+      // extrapolating over tens of pixels.
+      EXPECT_LT(c.mean, 0.15);
+      EXPECT_LT(c.worst, 1.0);
+    } else {
+      // The road's vanishing line passes through the epipole, so omega is proportional to the
+      // distance from it -- up to the linearised de-rotation (this drive turns by 0.01 rad),
+      // which moves where omega = 0 on each line by a fraction of a pixel.
+      EXPECT_LT(c.mean, 0.5);
+      EXPECT_LT(c.worst, 1.5);
+    }
+  }
+}
+
+TEST(BackgroundFlow, ProportionalExtrapolationResistsPatchesOfGrossErrors) {
+  // SGM's wrong omegas come in patches (a wrong surface, a repetitive texture): they tilt the
+  // line's slope, which a wide gap then amplifies, while the median ratio of the one-parameter
+  // model ignores them. (With small Gaussian noise alone the line is as good: 1.15 px against
+  // the proportional model's 1.30 px mean in this scene at 1 px sigma, measured.)
+  const ExtrapolationCase affine = extrapolateRoad(sf::ExtrapolationModel::kAffine, 1.0);
+  const ExtrapolationCase proportional =
+      extrapolateRoad(sf::ExtrapolationModel::kProportional, 1.0);
+  ASSERT_GT(proportional.n, 2000);
+  EXPECT_LT(proportional.mean, 0.75 * affine.mean) << proportional.mean << " vs " << affine.mean;
 }
 
 TEST(BackgroundFlow, SgmExtrapolationAndPlanesOnAStreet) {

@@ -119,6 +119,34 @@ TEST(EvalCounts, ForegroundBackgroundSplit) {
   EXPECT_EQ(s16.fg.gt_pixels, 2);
 }
 
+TEST(EvalCounts, SplitByLabelPoolsEachLabelAndFillsAsTheWhole) {
+  sf::FlowField gt = constantField(5, 1, 20.f, 0.f);
+  set(gt, 4, 0, 0.f, 0.f, false);  // no ground truth: counted nowhere
+  sf::FlowField est = constantField(5, 1, 20.f, 0.f);
+  set(est, 0, 0, 30.f, 0.f);        // outlier, label 1
+  set(est, 1, 0, 0.f, 0.f, false);  // hole, label 3: filled from its neighbours (20, 0)
+  set(est, 2, 0, 21.f, 0.f);        // fine, label 1
+  cv::Mat labels = (cv::Mat_<uint8_t>(1, 5) << 1, 3, 1, 0, 9);
+  const auto by = sf::evaluateFlowByLabel(gt, est, labels);
+  ASSERT_EQ(by.size(), 4u);  // grows to the largest label with ground truth
+  EXPECT_EQ(by[1].gt_pixels, 2);
+  EXPECT_EQ(by[1].outliers, 1);
+  EXPECT_DOUBLE_EQ(by[1].epe_sum, 11.0);
+  EXPECT_EQ(by[3].gt_pixels, 1);
+  EXPECT_EQ(by[3].outliers, 0);  // the devkit's filling, as evaluateFlow scores it
+  EXPECT_EQ(by[3].est_pixels, 0);
+  EXPECT_EQ(by[0].gt_pixels, 1);
+  EXPECT_EQ(by[2].gt_pixels, 0);
+  const sf::FlowErrorSummary whole = sf::evaluateFlow(gt, est);
+  sf::FlowErrorCounts sum;
+  for (const auto& c : by) sum.add(c);
+  EXPECT_EQ(sum.gt_pixels, whole.all.gt_pixels);
+  EXPECT_EQ(sum.outliers, whole.all.outliers);
+  EXPECT_EQ(sum.est_pixels, whole.all.est_pixels);
+  EXPECT_THROW(sf::evaluateFlowByLabel(gt, est, cv::Mat(1, 4, CV_8U, cv::Scalar(0))), sf::Error);
+  EXPECT_THROW(sf::evaluateFlowByLabel(gt, est, cv::Mat(1, 5, CV_16U, cv::Scalar(0))), sf::Error);
+}
+
 TEST(EvalCounts, SizeAndTypeMismatchThrow) {
   const sf::FlowField gt = constantField(4, 3, 0.f, 0.f);
   EXPECT_THROW(sf::evaluateFlow(gt, constantField(3, 4, 0.f, 0.f)), sf::Error);

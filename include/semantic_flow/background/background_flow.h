@@ -6,8 +6,10 @@
 //     d = delta * omega / (1 - omega) along the line through o' (epipolar_lines.h).
 //  3. SGM over omega labels with the network's costs (4 paths as the paper), forward and
 //     backward, left-right check -> semi-dense omega (sgm/bidirectional_sgm.h).
-//  4. 3D-geometry extrapolation: a missing omega is predicted from a line omega = a delta + b
-//     fitted to up to 50 omegas on the segment from p to o' (background pixels only).
+//  4. 3D-geometry extrapolation: a missing omega is predicted from the model omega = a delta
+//     (the paper: "the vz-ratio is also proportional to delta_p") fitted to up to 50 omegas on
+//     the segment from p to o' (background pixels only); ExtrapolationModel::kAffine fits a line
+//     a delta + b instead.
 //  5. Slanted planes (MotionSLIC-like, background/slanted_planes.h) -> dense smooth omega.
 //
 // Omega labels. The range comes from the SIFT inliers' vz-ratios (those at least
@@ -46,6 +48,20 @@
 #include "semantic_flow/sgm/sgm_kernel.h"
 
 namespace semantic_flow {
+
+// How step 4 predicts a missing omega from the omegas on its segment towards o'.
+//  kProportional: omega = a * delta with a the median of omega / delta. omega = v_z / Z, and a
+//    plane's 1 / Z is affine in the image, so along a line through o' it is affine in delta; it
+//    is proportional when the plane's vanishing line passes through o', as it does for the road
+//    and for the facades along the street under forward motion (the paper's statement). One
+//    robust parameter does not overshoot when the gap to the samples is wide: on the
+//    validation scenes (sf_run --scale 0.5) Fl-bg occ 17.08 % against the line's 18.35 %, most of
+//    it on the pixels the extrapolation fills (Fl there 52 % against 59 %).
+//  kAffine: least squares omega = a * delta + b with one 3-sigma rejection pass (exact for every
+//    plane, but its slope from samples that span a few pixels of delta is noisy).
+enum class ExtrapolationModel { kProportional, kAffine };
+ExtrapolationModel parseExtrapolationModel(const std::string& name);  // "proportional" / "affine"
+const char* toString(ExtrapolationModel m);
 
 struct BackgroundFlowOptions {
   // ---- 1. matching and F
@@ -96,7 +112,8 @@ struct BackgroundFlowOptions {
   // ---- 4. extrapolation
   int extrapolation_samples = 50;            // the paper: up to 50
   int extrapolation_min_samples = 6;         // fewer: no prediction (the planes fill it)
-  double extrapolation_min_spread_px = 4.0;  // delta spread below this: constant model
+  double extrapolation_min_spread_px = 4.0;  // kAffine: delta spread below this: constant model
+  ExtrapolationModel extrapolation_model = ExtrapolationModel::kProportional;
   // ---- 5. slanted planes
   SlantedPlaneOptions planes;
   // ---- stop early (benchmarking the steps); later outputs stay empty
@@ -231,7 +248,8 @@ cv::Mat omegaFromFlow(const EpipolarLineField& field, const FlowField& flow);
 struct ExtrapolationOptions {
   int samples = 50;
   int min_samples = 6;
-  double min_spread_px = 4.0;
+  ExtrapolationModel model = ExtrapolationModel::kProportional;
+  double min_spread_px = 4.0;                    // kAffine only
   float omega_min = -1e30f, omega_max = 0.999f;  // predictions are clamped to this range
 };
 // Fills the NaN pixels of `omega` (CV_32F) that are background (background != 0) from a

@@ -13,6 +13,7 @@
 //     the devkit's invalid value (0, 0) and are scored as zero flow);
 // an estimate without any valid pixel is scored as zero flow everywhere.
 #include <string>
+#include <vector>
 
 #include "semantic_flow/flow_field.h"
 
@@ -39,6 +40,12 @@ struct FlowErrorSummary {
 // empty every pixel is background-and-all, fg stays empty. Throws on size mismatch.
 FlowErrorSummary evaluateFlow(const FlowField& gt, const FlowField& estimate,
                               const cv::Mat& obj_map = cv::Mat());
+
+// The same scoring split by a per-pixel label (CV_8U, e.g. the pipeline's FlowSource map):
+// element i pools the ground-truth pixels labelled i (labels >= the vector's size grow it).
+// The estimate is filled as in evaluateFlow, so the counts add up to evaluateFlow's `all`.
+std::vector<FlowErrorCounts> evaluateFlowByLabel(const FlowField& gt, const FlowField& estimate,
+                                                 const cv::Mat& labels);
 
 // The devkit's hole filling (steps above). Returns a field that is valid wherever the devkit's
 // filled field is valid; remaining holes (see step 3) are set to (0, 0) and stay invalid.
