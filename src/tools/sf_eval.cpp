@@ -89,7 +89,7 @@ void printTable(const std::vector<Row>& rows) {
 // filled estimate is scored against both, and noc pixels are a subset of occ pixels).
 struct BySource {
   std::vector<sf::FlowErrorCounts> noc, occ;
-  int pairs = 0;
+  int pairs = 0, pairs_with_both = 0;  // occluded-only needs noc and occ ground truth per pair
 
   static void pool(std::vector<sf::FlowErrorCounts>& into,
                    const std::vector<sf::FlowErrorCounts>& add) {
@@ -108,6 +108,7 @@ struct BySource {
     if (!gt_noc.empty()) pool(noc, sf::evaluateFlowByLabel(gt_noc, est, src));
     if (!gt_occ.empty()) pool(occ, sf::evaluateFlowByLabel(gt_occ, est, src));
     ++pairs;
+    if (!gt_noc.empty() && !gt_occ.empty()) ++pairs_with_both;
   }
 
   void print() const {
@@ -127,9 +128,10 @@ struct BySource {
       occluded.outliers -= c.outliers;
       occluded.epe_sum -= c.epe_sum;
       occluded.est_pixels -= c.est_pixels;
+      const bool split = pairs_with_both == pairs && occluded.gt_pixels > 0;
       std::printf("%-20s %8s %8s %8s %8s %8s\n", sf::toString(static_cast<sf::FlowSource>(i)),
                   pct(total ? 100.0 * o.gt_pixels / total : NAN).c_str(), pct(c.fl()).c_str(),
-                  pct(occluded.gt_pixels > 0 ? occluded.fl() : NAN).c_str(), pct(o.fl()).c_str(),
+                  pct(split ? occluded.fl() : NAN).c_str(), pct(o.fl()).c_str(),
                   pct(o.epe()).c_str());
     }
   }
