@@ -53,12 +53,15 @@ namespace semantic_flow {
 //  kProportional: omega = a * delta with a the median of omega / delta. omega = v_z / Z, and a
 //    plane's 1 / Z is affine in the image, so along a line through o' it is affine in delta; it
 //    is proportional when the plane's vanishing line passes through o', as it does for the road
-//    and for the facades along the street under forward motion (the paper's statement). One
-//    robust parameter does not overshoot when the gap to the samples is wide: on the
-//    validation scenes (sf_run --scale 0.5) Fl-bg occ 17.08 % against the line's 18.35 %, most of
-//    it on the pixels the extrapolation fills (Fl there 52 % against 59 %).
+//    and for the facades along the street under forward motion (the paper's statement). The
+//    median of one parameter ignores patches of wrong SGM values that tilt a line, whose error
+//    a wide gap then amplifies: on the validation scenes (sf_run --scale 0.5) Fl-bg occ 17.08 %
+//    against the line's 18.35 %, most of it on the pixels the extrapolation fills (Fl there 52 %
+//    against 59 %). It is wrong for surfaces that are not planes through o' (a car at an angle
+//    when there are no instance masks: on the two KITTI pairs at full resolution the line is
+//    better, README "Figures").
 //  kAffine: least squares omega = a * delta + b with one 3-sigma rejection pass (exact for every
-//    plane, but its slope from samples that span a few pixels of delta is noisy).
+//    plane; as good under small independent noise, worse under patches of gross errors).
 enum class ExtrapolationModel { kProportional, kAffine };
 ExtrapolationModel parseExtrapolationModel(const std::string& name);  // "proportional" / "affine"
 const char* toString(ExtrapolationModel m);
