@@ -143,29 +143,15 @@ FlowErrorSummary evaluateFlow(const FlowField& gt, const FlowField& estimate,
                   sizeText(gt.size()));
     }
   }
-  cv::Mat fg;  // CV_8U, nonzero = foreground (devkit: O_map value != 0)
-  if (!obj_map.empty()) fg = (obj_map != 0);
-
-  const FlowField filled = interpolateBackground(estimate);
+  // Label 1 = foreground (devkit: O_map value != 0), 0 = background.
+  cv::Mat fg = cv::Mat::zeros(gt.flow.size(), CV_8U);
+  if (!obj_map.empty()) fg.setTo(1, obj_map != 0);
+  const std::vector<FlowErrorCounts> by = evaluateFlowByLabel(gt, estimate, fg);
   FlowErrorSummary s;
-  for (int y = 0; y < gt.flow.rows; ++y) {
-    const auto* g = gt.flow.ptr<cv::Vec2f>(y);
-    const auto* gm = gt.valid.ptr<uint8_t>(y);
-    const auto* e = filled.flow.ptr<cv::Vec2f>(y);
-    const auto* em = estimate.valid.ptr<uint8_t>(y);  // density counts the unfilled estimate
-    const uint8_t* fgm = fg.empty() ? nullptr : fg.ptr<uint8_t>(y);
-    for (int x = 0; x < gt.flow.cols; ++x) {
-      if (!gm[x]) continue;
-      const float du = g[x][0] - e[x][0], dv = g[x][1] - e[x][1];
-      FlowErrorCounts px;
-      px.gt_pixels = 1;
-      px.outliers = isFlOutlier(du, dv, g[x][0], g[x][1]) ? 1 : 0;
-      px.epe_sum = std::sqrt(du * du + dv * dv);
-      px.est_pixels = em[x] ? 1 : 0;
-      s.all.add(px);
-      (fgm && fgm[x] ? s.fg : s.bg).add(px);
-    }
-  }
+  if (by.size() > 0) s.bg = by[0];
+  if (by.size() > 1) s.fg = by[1];
+  s.all = s.bg;
+  s.all.add(s.fg);
   return s;
 }
 
