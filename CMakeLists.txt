@@ -140,7 +140,7 @@ function(sf_tool name)
 endfunction()
 
 sf_tool(sf_scenes synthetic)
-sf_tool(sf_eval eval pipeline)
+sf_tool(sf_eval eval)
 sf_tool(sf_baseline eval)
 sf_tool(sf_train matcher)
 sf_tool(sf_match_bench matcher eval)

@@ -200,24 +200,6 @@ struct FlowPipeline::Frame {
   }
 };
 
-const char* toString(FlowSource s) {
-  switch (s) {
-    case FlowSource::kNone:
-      return "none";
-    case FlowSource::kBackgroundMatched:
-      return "background_matched";
-    case FlowSource::kBackgroundGeometry:
-      return "background_geometry";
-    case FlowSource::kObjectMatched:
-      return "object_matched";
-    case FlowSource::kObjectFallback:
-      return "object_fallback";
-    case FlowSource::kInterpolated:
-      return "interpolated";
-  }
-  return "?";
-}
-
 FlowPipeline::FlowPipeline(PipelineOptions options) {
   setOptions(options);
 }

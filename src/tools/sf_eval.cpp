@@ -15,11 +15,11 @@
 #include "semantic_flow/error.h"
 #include "semantic_flow/eval/flow_metrics.h"
 #include "semantic_flow/eval/flow_visualization.h"
+#include "semantic_flow/flow_source.h"
 #include "semantic_flow/io/cli_args.h"
 #include "semantic_flow/io/flow_io.h"
 #include "semantic_flow/io/kitti_layout.h"
 #include "semantic_flow/io/mask_io.h"
-#include "semantic_flow/pipeline/flow_pipeline.h"
 
 namespace sf = semantic_flow;
 namespace fs = std::filesystem;

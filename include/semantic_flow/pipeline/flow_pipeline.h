@@ -22,6 +22,7 @@
 
 #include "semantic_flow/background/background_flow.h"
 #include "semantic_flow/flow_field.h"
+#include "semantic_flow/flow_source.h"
 #include "semantic_flow/geometry/rigid_motion.h"
 #include "semantic_flow/interpolation/dense_interpolation.h"
 #include "semantic_flow/matcher/cost_aggregation.h"
@@ -69,16 +70,6 @@ struct PipelineOptions {
   // images rather than the reduced ones (SiftSource in background_flow.h).
   bool sift_at_input_resolution = true;
   InterpolationOptions interpolation;
-};
-
-// Where a pixel's flow came from (the `source` image).
-enum class FlowSource : uint8_t {
-  kNone = 0,
-  kBackgroundMatched = 1,   // SGM over vz-ratios, passed the left-right check
-  kBackgroundGeometry = 2,  // extrapolation / slanted planes
-  kObjectMatched = 3,       // SGM along the object's epipolar lines, passed the LR check
-  kObjectFallback = 4,      // the network's confident match (the object's F failed)
-  kInterpolated = 5,        // edge-aware interpolation
 };
 
 struct ObjectReport {
@@ -173,7 +164,5 @@ class FlowPipeline {
   std::unique_ptr<FeatureExtractor> extractor_;
   std::shared_ptr<const Frame> previous_;
 };
-
-const char* toString(FlowSource s);
 
 }  // namespace semantic_flow
