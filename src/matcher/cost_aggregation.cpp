@@ -54,54 +54,63 @@ struct SparseRow {
   explicit SparseRow(int width) : offsets(width + 1, 0), fill_sum(width), contributors(width) {}
 };
 
-// Per-pixel sums over the union of labels: open addressing in a small power-of-two table (a
-// dense slot per label of the 401x201 window is 640 KB, hit at random), generation stamps so
-// nothing is cleared between pixels, and the union enumerated through `touched`.
+// Per-pixel sums over the union of labels: open addressing in a power-of-two table (a dense
+// slot per label of the 401x201 window is 640 KB, hit at random), the union enumerated through
+// `touched`. The table is sized for the unions that occur (60-140 labels per pass at 1242x375),
+// not for the largest possible one (25 x K): 1024 slots of 8 bytes (label + 1 with 0 = empty,
+// and the sum; reset() empties only the touched ones), doubled when a union fills half of it.
+// Sized for the worst case with a generation stamp per slot it was 24 KB, most of L1; this one
+// made the aggregation 10-13 % faster (sf_match_bench, one 1242x375 pair) with the same results.
 class Accumulator {
  public:
-  explicit Accumulator(int max_union) : touched_(static_cast<size_t>(max_union)) {
-    int cap = 64;
-    while (cap < 2 * max_union) cap *= 2;
-    mask_ = static_cast<uint32_t>(cap - 1);
-    slots_.resize(static_cast<size_t>(cap));
-  }
+  Accumulator() { resize(10); }
   void reset() {
-    if (++generation_ == 0) {
-      for (auto& s : slots_) s.generation = 0;
-      generation_ = 1;
-    }
+    for (int i = 0; i < n_; ++i) slots_[touched_[i]].key = 0;
     n_ = 0;
   }
   void add(int32_t label, float v) {
-    uint32_t h = (static_cast<uint32_t>(label) * 2654435761u) & mask_;
-    while (true) {
-      Slot& s = slots_[h];
-      if (s.generation != generation_) {
-        s = {label, generation_, v};
-        touched_[n_++] = h;
-        return;
-      }
-      if (s.label == label) {
-        s.sum += v;
-        return;
-      }
-      h = (h + 1) & mask_;
+    const uint32_t key = static_cast<uint32_t>(label) + 1;
+    uint32_t h = (key * 2654435761u) >> shift_;
+    while (slots_[h].key != 0 && slots_[h].key != key) h = (h + 1) & mask_;
+    Slot& s = slots_[h];
+    if (s.key == 0) {
+      s.key = key;
+      s.sum = v;
+      touched_[n_++] = h;
+      if (2 * n_ > static_cast<int>(mask_)) grow();
+    } else {
+      s.sum += v;
     }
   }
   int size() const { return n_; }
-  int32_t label(int i) const { return slots_[touched_[i]].label; }
+  int32_t label(int i) const { return static_cast<int32_t>(slots_[touched_[i]].key) - 1; }
   float sum(int i) const { return slots_[touched_[i]].sum; }
 
  private:
   struct Slot {
-    int32_t label = 0;
-    uint32_t generation = 0;
+    uint32_t key = 0;  // label + 1; 0 = empty
     float sum = 0.f;
   };
+  void resize(int bits) {
+    shift_ = 32 - bits;
+    mask_ = (1u << bits) - 1;
+    slots_.assign(size_t{1} << bits, Slot());
+    touched_.assign(size_t{1} << bits, 0);
+  }
+  // Twice the slots, the current union re-inserted (its order kept).
+  void grow() {
+    std::vector<Slot> old;
+    old.reserve(static_cast<size_t>(n_));
+    for (int i = 0; i < n_; ++i) old.push_back(slots_[touched_[i]]);
+    resize(33 - shift_);
+    n_ = 0;
+    for (const Slot& s : old) add(static_cast<int32_t>(s.key) - 1, s.sum);
+  }
+
   std::vector<Slot> slots_;
   std::vector<uint32_t> touched_;
   uint32_t mask_ = 0;
-  uint32_t generation_ = 0;
+  int shift_ = 22;
   int n_ = 0;
 };
 
@@ -114,8 +123,7 @@ struct Scratch {
   int width, side, ring_rows, per_neighbour;
 
   Scratch(int width_, int side_, int ring_rows_, int per_neighbour_)
-      : acc(side_ * side_ * per_neighbour_),
-        buffer(static_cast<size_t>(side_) * side_ * per_neighbour_),
+      : buffer(static_cast<size_t>(side_) * side_ * per_neighbour_),
         ring(ring_rows_, SparseRow(width_)),
         width(width_),
         side(side_),

@@ -85,13 +85,15 @@ TopKMatches naiveAggregate(const TopKMatches& in, int iterations, int window, bo
   return cur;
 }
 
-TopKMatches randomMatches(int w, int h, int k, const SearchWindow& win, uint64_t seed) {
+// Lists of 1..k random labels (all k with `full`) with random scores, sorted best first.
+TopKMatches randomMatches(int w, int h, int k, const SearchWindow& win, uint64_t seed,
+                          bool full = false) {
   TopKMatches m(w, h, k, win);
   cv::RNG rng(seed);
   for (int y = 0; y < h; ++y) {
     for (int x = 0; x < w; ++x) {
       std::vector<std::pair<int32_t, float>> list;
-      const int n = rng.uniform(1, k + 1);  // varying counts
+      const int n = full ? k : rng.uniform(1, k + 1);  // varying counts
       while (static_cast<int>(list.size()) < n) {
         const int32_t l = rng.uniform(0, win.numLabels());
         if (std::any_of(list.begin(), list.end(), [&](auto& p) { return p.first == l; })) continue;
@@ -205,6 +207,32 @@ TEST(Aggregation, SeparableEqualsDirect2D) {
           if (g.labels(x, y)[i] != ref.labels(x, y)[i]) {
             EXPECT_NEAR(ref.scores(x, y)[i], g.scores(x, y)[i], 1e-5);
           }
+        }
+      }
+    }
+  }
+}
+
+// Unions larger than the accumulator's initial table (it doubles at 512 labels): 25 neighbours
+// with 30 random labels each out of 1271 give ~570 distinct labels per interior pixel, and the
+// result still equals the direct 2D evaluation.
+TEST(Aggregation, LargeUnionsEqualDirect2D) {
+  const SearchWindow win(20, 15);
+  const TopKMatches m = randomMatches(24, 18, 30, win, 5, true);
+  AggregationOptions o;
+  o.iterations = 1;
+  o.window = 5;
+  o.union_top = 0;
+  o.mode = AggregationMode::kRawScore;
+  const TopKMatches g = aggregateCosts(m, o);
+  const TopKMatches ref = naiveAggregate(m, 1, 5, false, 1.f);
+  for (int y = 0; y < 18; ++y) {
+    for (int x = 0; x < 24; ++x) {
+      ASSERT_EQ(g.count(x, y), ref.count(x, y)) << x << "," << y;
+      for (int i = 0; i < g.count(x, y); ++i) {
+        EXPECT_NEAR(g.scores(x, y)[i], ref.scores(x, y)[i], 1e-5);
+        if (g.labels(x, y)[i] != ref.labels(x, y)[i]) {
+          EXPECT_NEAR(ref.scores(x, y)[i], g.scores(x, y)[i], 1e-5);
         }
       }
     }
