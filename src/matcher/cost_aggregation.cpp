@@ -60,7 +60,7 @@ struct SparseRow {
 // not for the largest possible one (25 x K): 1024 slots of 8 bytes (label + 1 with 0 = empty,
 // and the sum; reset() empties only the touched ones), doubled when a union fills half of it.
 // Sized for the worst case with a generation stamp per slot it was 24 KB, most of L1; this one
-// made the aggregation 10-13 % faster (sf_match_bench, one 1242x375 pair) with the same results.
+// made the aggregation ~10 % faster (sf_match_bench, one 1242x375 pair) with the same results.
 class Accumulator {
  public:
   Accumulator() { resize(10); }

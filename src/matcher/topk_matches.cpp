@@ -483,7 +483,7 @@ TopKMatches exhaustiveTopK(const FeatureMap& first, const FeatureMap& second,
 }
 
 TopKMatches fastTopK(const FeatureMap& first, const FeatureMap& second, const SearchWindow& window,
-                     const TopKSearchOptions& options) {
+                     const TopKSearchOptions& options, TopKTimings* timings) {
   checkPair(first, second, "fastTopK");
   checkWindowAndK(window, options.k, "fastTopK");
   if (options.coarse_k < options.k) throw Error("fastTopK: coarse_k must be >= k");
@@ -499,6 +499,13 @@ TopKMatches fastTopK(const FeatureMap& first, const FeatureMap& second, const Se
        options.query_mask.rows != first.height)) {
     throw Error("fastTopK: query_mask must be CV_8UC1 of the image's size");
   }
+  TopKTimings t;
+  auto t0 = std::chrono::steady_clock::now();
+  const auto lap = [&t0](double& into) {
+    const auto now = std::chrono::steady_clock::now();
+    into = std::chrono::duration<double>(now - t0).count();
+    t0 = now;
+  };
   // Pyramid: stop when the window is small enough for exhaustive search, or when a further
   // level would leave fewer labels than coarse_k or an image too small to match.
   std::vector<Level> levels;
@@ -521,17 +528,22 @@ TopKMatches fastTopK(const FeatureMap& first, const FeatureMap& second, const Se
   }
 
   const int top = static_cast<int>(levels.size()) - 1;
+  t.levels = top;
   const QuerySet query =
       makeQuerySet(first.width, first.height, options.query_stride, options.query_mask);
+  lap(t.pyramid);
   if (top == 0) {  // the window is small enough: exhaustive on the queried pixels
     TopKMatches out(first.width, first.height, options.k, window);
     exhaustiveInto(levels[0], cv::Rect(0, 0, first.width, first.height), query, out);
+    lap(t.finest);
+    if (timings) *timings = t;
     return out;
   }
   const Level& coarsest = levels[top];
   TopKMatches current(coarsest.width(), coarsest.height(), options.coarse_k, coarsest.window);
   exhaustiveInto(coarsest, cv::Rect(0, 0, coarsest.width(), coarsest.height()), QuerySet(),
                  current);
+  lap(t.coarsest);
   // The coarse levels at full density. Their lists are only partially ordered (best first,
   // worst last) except at level 1, whose sorted lists the finest level takes its best from.
   for (int l = top - 1; l >= 1; --l) {
@@ -545,9 +557,12 @@ TopKMatches fastTopK(const FeatureMap& first, const FeatureMap& second, const Se
       std::swap(current, next);
     }
   }
+  lap(t.coarse_levels);
   // (When level 1 is the exhaustive one, its bounded lists are sorted too.)
   TopKMatches out(first.width, first.height, options.k, window);
   refineFinest(levels[0], current, options, query, out);
+  lap(t.finest);
+  if (timings) *timings = t;
   return out;
 }
 

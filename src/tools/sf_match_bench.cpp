@@ -69,9 +69,11 @@ double peakRssMb() {
 
 struct Timing {
   double wall = 0, cpu = 0;
+  double last = 0;  // wall seconds of the latest add
   int n = 0;
   void add(const Stopwatch& s) {
-    wall += s.wall();
+    last = s.wall();
+    wall += last;
     cpu += s.cpu();
     ++n;
   }
@@ -108,6 +110,8 @@ struct DescriptorReport {
   Accuracy entropy_acc, raw_best_acc;
   Recall recall;
   Timing features, topk, aggregation, match_total;
+  sf::TopKTimings topk_steps;  // summed over the pairs
+  int topk_levels = 0;
 };
 
 // Loads an image pair and its ground truth at `scale` (flow values scaled, GT resampled by
@@ -281,10 +285,16 @@ int main(int argc, char** argv) {
         const sf::SearchWindow window = sf::SearchWindow::forImageWidth(size.width);
         Stopwatch total;
         sf::TopKMatches topk;
+        sf::TopKTimings steps;
         {
           Stopwatch sw;
-          topk = sf::fastTopK(fa, fb, window, so);
+          topk = sf::fastTopK(fa, fb, window, so, &steps);
           rep.topk.add(sw);
+          rep.topk_steps.pyramid += steps.pyramid;
+          rep.topk_steps.coarsest += steps.coarsest;
+          rep.topk_steps.coarse_levels += steps.coarse_levels;
+          rep.topk_steps.finest += steps.finest;
+          rep.topk_levels = steps.levels;
         }
         sf::TopKMatches aggregated;
         {
@@ -333,9 +343,13 @@ int main(int argc, char** argv) {
             ++rep.recall.crops;
           }
         }
-        std::fprintf(stderr, "  %s %s: top-K %.2fs, aggregation %.2fs wall\n", pair.id.c_str(),
-                     rep.name.c_str(), rep.topk.n ? rep.topk.wall / rep.topk.n : 0.0,
-                     rep.aggregation.n ? rep.aggregation.wall / rep.aggregation.n : 0.0);
+        // This pair's own times (the first pair's include first-touch page faults: the learned
+        // pyramid took 0.40 s on the first pair and 0.10 s on the next one).
+        std::fprintf(stderr,
+                     "  %s %s: top-K %.2fs (pyramid %.2f, coarsest %.2f, between %.2f, finest "
+                     "%.2f), aggregation %.2fs wall\n",
+                     pair.id.c_str(), rep.name.c_str(), rep.topk.last, steps.pyramid,
+                     steps.coarsest, steps.coarse_levels, steps.finest, rep.aggregation.last);
       }
     }
 
@@ -369,6 +383,15 @@ int main(int argc, char** argv) {
           r.name.c_str(), fmt(r.entropy_acc.within3Pct()).c_str(),
           fmt(r.entropy_acc.flPct()).c_str(), fmt(r.raw_best_acc.within3Pct()).c_str(),
           fmt(r.raw_best_acc.flPct()).c_str());
+    }
+    for (const DescriptorReport& r : reports) {
+      if (!r.note.empty() || r.topk.n == 0) continue;
+      const double n = r.topk.n;
+      std::printf(
+          "%s top-K steps (wall s per pair): pyramid %.3f, coarsest level (exhaustive) %.3f, "
+          "%d level(s) between %.3f, finest level %.3f\n",
+          r.name.c_str(), r.topk_steps.pyramid / n, r.topk_steps.coarsest / n,
+          std::max(0, r.topk_levels - 1), r.topk_steps.coarse_levels / n, r.topk_steps.finest / n);
     }
     std::printf(
         "recall: %% of %d-px crops (3 per set, first pair) where the fast search's best "

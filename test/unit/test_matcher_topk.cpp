@@ -239,6 +239,8 @@ TEST(FastTopK, CoarseToFineFindsThePlantedShiftAndTheExhaustiveTopK) {
   EXPECT_LE(r.top1_score_ratio, 1.0 + 1e-6);
 }
 
+// Deterministic, and the same lists when the caller asks for the steps' timings, which count
+// the pyramid's levels (25x13 = 325 labels -> 91 -> 28: two levels above the finest).
 TEST(FastTopK, IsDeterministic) {
   const FeatureMap a = smoothFeatures(64, 40, 16, 7);
   const FeatureMap b = shifted(a, -5, 2, smoothFeatures(64, 40, 16, 57));
@@ -247,7 +249,14 @@ TEST(FastTopK, IsDeterministic) {
   o.coarse_k = 8;
   o.coarsest_max_labels = 50;
   const TopKMatches m1 = fastTopK(a, b, SearchWindow(12, 6), o);
-  const TopKMatches m2 = fastTopK(a, b, SearchWindow(12, 6), o);
+  semantic_flow::TopKTimings t;
+  t.finest = -1;
+  const TopKMatches m2 = fastTopK(a, b, SearchWindow(12, 6), o, &t);
+  EXPECT_EQ(t.levels, 2);
+  EXPECT_GE(t.pyramid, 0.0);
+  EXPECT_GE(t.coarsest, 0.0);
+  EXPECT_GE(t.coarse_levels, 0.0);
+  EXPECT_GE(t.finest, 0.0);
   for (int y = 0; y < 40; ++y) {
     for (int x = 0; x < 64; ++x) {
       ASSERT_EQ(m1.count(x, y), m2.count(x, y));

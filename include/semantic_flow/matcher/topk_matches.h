@@ -114,10 +114,20 @@ struct TopKSearchOptions {
   cv::Mat query_mask;
 };
 
+// Wall seconds of fastTopK's steps, for benchmarks: the pyramid (downsampled and quantised
+// maps), the exhaustive search at the coarsest level, the levels between (refinement and
+// propagation) and the finest level (or the one exhaustive search when there is no pyramid).
+struct TopKTimings {
+  double pyramid = 0, coarsest = 0, coarse_levels = 0, finest = 0;
+  int levels = 0;  // pyramid levels above the finest
+};
+
 // Coarse-to-fine + propagation search (see the file comment). Deterministic for a given seed.
-// Throws Error on bad input (including a query mask of the wrong size or type).
+// Throws Error on bad input (including a query mask of the wrong size or type). `timings`
+// (optional) receives the steps' seconds.
 TopKMatches fastTopK(const FeatureMap& first, const FeatureMap& second, const SearchWindow& window,
-                     const TopKSearchOptions& options = TopKSearchOptions());
+                     const TopKSearchOptions& options = TopKSearchOptions(),
+                     TopKTimings* timings = nullptr);
 
 // How well a fast search reproduces the exhaustive one on a crop.
 struct TopKRecall {
