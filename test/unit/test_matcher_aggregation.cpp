@@ -85,6 +85,24 @@ TopKMatches naiveAggregate(const TopKMatches& in, int iterations, int window, bo
   return cur;
 }
 
+// The same counts and scores per pixel as the reference (naiveAggregate).
+void expectEqualToReference(const TopKMatches& g, const TopKMatches& ref) {
+  ASSERT_EQ(g.width(), ref.width());
+  ASSERT_EQ(g.height(), ref.height());
+  for (int y = 0; y < g.height(); ++y) {
+    for (int x = 0; x < g.width(); ++x) {
+      ASSERT_EQ(g.count(x, y), ref.count(x, y)) << x << "," << y;
+      for (int i = 0; i < g.count(x, y); ++i) {
+        EXPECT_NEAR(g.scores(x, y)[i], ref.scores(x, y)[i], 1e-5);
+        // Labels may swap only where the reference scores tie within rounding.
+        if (g.labels(x, y)[i] != ref.labels(x, y)[i]) {
+          EXPECT_NEAR(ref.scores(x, y)[i], g.scores(x, y)[i], 1e-5);
+        }
+      }
+    }
+  }
+}
+
 // Lists of 1..k random labels (all k with `full`) with random scores, sorted best first.
 TopKMatches randomMatches(int w, int h, int k, const SearchWindow& win, uint64_t seed,
                           bool full = false) {
@@ -198,18 +216,7 @@ TEST(Aggregation, SeparableEqualsDirect2D) {
     o.temperature = 0.2f;
     const TopKMatches g = aggregateCosts(m, o);
     const TopKMatches ref = naiveAggregate(m, 3, 5, softmax, 0.2f);
-    for (int y = 0; y < 9; ++y) {
-      for (int x = 0; x < 13; ++x) {
-        ASSERT_EQ(g.count(x, y), ref.count(x, y)) << x << "," << y;
-        for (int i = 0; i < g.count(x, y); ++i) {
-          EXPECT_NEAR(g.scores(x, y)[i], ref.scores(x, y)[i], 1e-5);
-          // Labels may swap only where the reference scores tie within rounding.
-          if (g.labels(x, y)[i] != ref.labels(x, y)[i]) {
-            EXPECT_NEAR(ref.scores(x, y)[i], g.scores(x, y)[i], 1e-5);
-          }
-        }
-      }
-    }
+    expectEqualToReference(g, ref);
   }
 }
 
@@ -226,17 +233,7 @@ TEST(Aggregation, LargeUnionsEqualDirect2D) {
   o.mode = AggregationMode::kRawScore;
   const TopKMatches g = aggregateCosts(m, o);
   const TopKMatches ref = naiveAggregate(m, 1, 5, false, 1.f);
-  for (int y = 0; y < 18; ++y) {
-    for (int x = 0; x < 24; ++x) {
-      ASSERT_EQ(g.count(x, y), ref.count(x, y)) << x << "," << y;
-      for (int i = 0; i < g.count(x, y); ++i) {
-        EXPECT_NEAR(g.scores(x, y)[i], ref.scores(x, y)[i], 1e-5);
-        if (g.labels(x, y)[i] != ref.labels(x, y)[i]) {
-          EXPECT_NEAR(ref.scores(x, y)[i], g.scores(x, y)[i], 1e-5);
-        }
-      }
-    }
-  }
+  expectEqualToReference(g, ref);
 }
 
 // Strided aggregation on a stride grid equals the dense aggregation of the grid packed into a
