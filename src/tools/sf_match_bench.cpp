@@ -110,8 +110,7 @@ struct DescriptorReport {
   Accuracy entropy_acc, raw_best_acc;
   Recall recall;
   Timing features, topk, aggregation, match_total;
-  sf::TopKTimings topk_steps;  // summed over the pairs
-  int topk_levels = 0;
+  sf::TopKTimings topk_steps;  // seconds summed over the pairs; levels of the last pair
 };
 
 // Loads an image pair and its ground truth at `scale` (flow values scaled, GT resampled by
@@ -294,7 +293,7 @@ int main(int argc, char** argv) {
           rep.topk_steps.coarsest += steps.coarsest;
           rep.topk_steps.coarse_levels += steps.coarse_levels;
           rep.topk_steps.finest += steps.finest;
-          rep.topk_levels = steps.levels;
+          rep.topk_steps.levels = steps.levels;
         }
         sf::TopKMatches aggregated;
         {
@@ -391,7 +390,8 @@ int main(int argc, char** argv) {
           "%s top-K steps (wall s per pair): pyramid %.3f, coarsest level (exhaustive) %.3f, "
           "%d level(s) between %.3f, finest level %.3f\n",
           r.name.c_str(), r.topk_steps.pyramid / n, r.topk_steps.coarsest / n,
-          std::max(0, r.topk_levels - 1), r.topk_steps.coarse_levels / n, r.topk_steps.finest / n);
+          std::max(0, r.topk_steps.levels - 1), r.topk_steps.coarse_levels / n,
+          r.topk_steps.finest / n);
     }
     std::printf(
         "recall: %% of %d-px crops (3 per set, first pair) where the fast search's best "

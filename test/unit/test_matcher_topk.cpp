@@ -240,7 +240,8 @@ TEST(FastTopK, CoarseToFineFindsThePlantedShiftAndTheExhaustiveTopK) {
 }
 
 // Deterministic, and the same lists when the caller asks for the steps' timings, which count
-// the pyramid's levels (25x13 = 325 labels -> 91 -> 28: two levels above the finest).
+// the pyramid's levels (25x13 = 325 labels -> 13x7 = 91 -> 7x5 = 35: two levels above the
+// finest).
 TEST(FastTopK, IsDeterministic) {
   const FeatureMap a = smoothFeatures(64, 40, 16, 7);
   const FeatureMap b = shifted(a, -5, 2, smoothFeatures(64, 40, 16, 57));
