@@ -317,6 +317,58 @@ cv::Mat omegaFromFlow(const EpipolarLineField& field, const FlowField& flow) {
   return omega;
 }
 
+namespace {
+
+// The measured vz-ratios (and their deltas) on the line through pixel (x, y) and the epipole,
+// nearest first: the segment towards the epipole, `len` steps of (sx, sy), and with
+// o.both_sides also the ray beyond p, the two walked in lockstep; foreground and unmeasured
+// pixels are skipped, at most o.samples are kept. The paper searches the segment only. Why the
+// ray beyond p too: the background an object hides in image 2 lies on the object's side away from
+// the epipole (a nearer surface moves away from the epipole faster than what is behind it), so
+// the segment crosses the object and samples whatever lies beyond it, often a farther surface
+// near the epipole, whose omega / delta overshoots; on a plane that contains the translation (the
+// road, the facades) omega is proportional to delta along the whole line, and the nearest samples
+// on either side are the likeliest to be on p's own surface.
+void collectLineSamples(const cv::Mat& omega, const cv::Mat& delta, const cv::Mat& background,
+                        int x, int y, double sx, double sy, int len, const ExtrapolationOptions& o,
+                        std::vector<double>& ds, std::vector<double>& ws) {
+  ds.clear();
+  ws.clear();
+  // -1: (qx, qy) is outside the image; otherwise whether the walk goes on.
+  const auto sample = [&](int qx, int qy) {
+    if (qx < 0 || qy < 0 || qx >= omega.cols || qy >= omega.rows) return -1;
+    const float w = omega.at<float>(qy, qx);
+    if (background.at<uchar>(qy, qx) && std::isfinite(w)) {
+      ds.push_back(delta.at<float>(qy, qx));
+      ws.push_back(w);
+    }
+    return static_cast<int>(ds.size()) < o.samples ? 1 : 0;
+  };
+  bool towards = true, away = o.both_sides;
+  for (int t = 1; towards || away; ++t) {
+    if (towards) {
+      if (t > len) {
+        towards = false;
+      } else {
+        const int r = sample(static_cast<int>(std::lround(x + t * sx)),
+                             static_cast<int>(std::lround(y + t * sy)));
+        // The epipole may lie outside the image: a first step outside is skipped, but the
+        // segment never re-enters once it has left towards an outside epipole.
+        if (r == 0) return;
+        if (r < 0 && t > 1) towards = false;
+      }
+    }
+    if (away) {
+      const int r = sample(static_cast<int>(std::lround(x - t * sx)),
+                           static_cast<int>(std::lround(y - t * sy)));
+      if (r == 0) return;
+      if (r < 0) away = false;
+    }
+  }
+}
+
+}  // namespace
+
 cv::Mat extrapolateOmega(const cv::Mat& omega, const cv::Mat& delta, const cv::Mat& background,
                          const Eigen::Vector2d& epipole, const ExtrapolationOptions& o,
                          int* filled) {
@@ -335,29 +387,12 @@ cv::Mat extrapolateOmega(const cv::Mat& omega, const cv::Mat& delta, const cv::M
         if (!background.at<uchar>(y, x) || std::isfinite(omega.at<float>(y, x))) continue;
         const float dp = delta.at<float>(y, x);
         if (!std::isfinite(dp)) continue;
-        // Walk from p towards the epipole, one pixel along the dominant axis per step.
+        // Walk p's line through the epipole, one pixel along the dominant axis per step.
         const double vx = epipole.x() - x, vy = epipole.y() - y;
         const double len = std::max(std::abs(vx), std::abs(vy));
         if (len < 1) continue;
-        const double sx = vx / len, sy = vy / len;
-        ds.clear();
-        ws.clear();
-        for (int t = 1; t <= static_cast<int>(len); ++t) {
-          const int qx = static_cast<int>(std::lround(x + t * sx));
-          const int qy = static_cast<int>(std::lround(y + t * sy));
-          if (qx < 0 || qy < 0 || qx >= W || qy >= H) {
-            // The epipole may lie outside the image: skip ahead until the segment re-enters
-            // (it never does once it has left towards an outside epipole).
-            if (t > 1) break;
-            continue;
-          }
-          if (!background.at<uchar>(qy, qx)) continue;
-          const float w = omega.at<float>(qy, qx);
-          if (!std::isfinite(w)) continue;
-          ds.push_back(delta.at<float>(qy, qx));
-          ws.push_back(w);
-          if (static_cast<int>(ds.size()) >= o.samples) break;
-        }
+        collectLineSamples(omega, delta, background, x, y, vx / len, vy / len,
+                           static_cast<int>(len), o, ds, ws);
         if (static_cast<int>(ds.size()) < o.min_samples) continue;
         double a = 0, b = 0;
         if (o.model == ExtrapolationModel::kProportional) {
@@ -657,7 +692,8 @@ BackgroundFlowResult estimateBackgroundFlow(
   r.status_text = text.str();
   if (!o.run_extrapolation) return r;
 
-  // ---- 4. extrapolation towards the epipole (image 1's: the segment p -> o lies on p's line)
+  // ---- 4. extrapolation along the lines through the epipole (image 1's: p's line holds the
+  // segment p -> o)
   t0 = Clock::now();
   const Eigen::Vector3d e1 = epipoles(r.F_used).e1;
   const Eigen::Vector2d epipole1 =
@@ -667,6 +703,7 @@ BackgroundFlowResult estimateBackgroundFlow(
   eo.min_samples = o.extrapolation_min_samples;
   eo.min_spread_px = o.extrapolation_min_spread_px;
   eo.model = o.extrapolation_model;
+  eo.both_sides = o.extrapolation_both_sides;
   eo.omega_min = r.omega_labels.front();
   eo.omega_max = r.omega_labels.back();
   r.omega_extrapolated =

@@ -116,6 +116,10 @@ void addPipelineArguments(CliArgs& args) {
       .option("extrapolation-model", "proportional|affine",
               "missing vz-ratios from omega = a delta (the paper) or a line a delta + b", false,
               toString(d.background.extrapolation_model))
+      .option("extrapolation-sides", "both|towards",
+              "vz-ratio samples from both sides of the pixel on its line through the epipole, "
+              "nearest first, or from the segment towards the epipole only (the paper)",
+              false, d.background.extrapolation_both_sides ? "both" : "towards")
       .option("object-min-threshold", "PX",
               "objects' RANSAC threshold at least this many input-image pixels (0 = off)", false,
               std::to_string(d.object_min_threshold_input_px))
@@ -187,6 +191,8 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   o.background.planes.superpixel_size = args.getInt("superpixel-size");
   o.background.extrapolation_samples = args.getInt("extrapolation-samples");
   o.background.extrapolation_model = parseExtrapolationModel(args.get("extrapolation-model"));
+  o.background.extrapolation_both_sides =
+      twoWayChoice(args, "extrapolation-sides", "both", "towards");
   o.object_scales = parseScales(args.get("object-scales"));
   o.object_planes = twoWayChoice(args, "object-fill", "planes", "epic");
   o.object.disparity_margin_px = static_cast<float>(args.getDouble("disparity-margin"));

@@ -561,6 +561,12 @@ void FlowNodelet::configCb(SemanticFlowConfig& c, uint32_t) {
     c.extrapolation_model = "proportional";
     o.background.extrapolation_model = ExtrapolationModel::kProportional;
   }
+  if (c.extrapolation_sides != "both" && c.extrapolation_sides != "towards") {
+    ROS_WARN("semantic_flow: extrapolation_sides must be both or towards (got '%s'); using both",
+             c.extrapolation_sides.c_str());
+    c.extrapolation_sides = "both";
+  }
+  o.background.extrapolation_both_sides = c.extrapolation_sides == "both";
   o.sift_at_input_resolution = c.sift_at_input_resolution;
   try {
     o.background.geometry = parseBackgroundGeometry(c.background_geometry);

@@ -311,6 +311,57 @@ TEST(BackgroundFlow, ProportionalExtrapolationResistsPatchesOfGrossErrors) {
   EXPECT_LT(proportional.mean, 0.75 * affine.mean) << proportional.mean << " vs " << affine.mean;
 }
 
+// Mean disparity error (px) of the extrapolation in a hole on the outer side of an object: a
+// facade with omega = a delta on the whole line through the epipole, an object between the hole
+// and the epipole, and beyond the object a farther, fronto-parallel surface (constant omega)
+// around the epipole, which is all that the segment towards the epipole reaches.
+double extrapolateBesideAnObject(bool both_sides) {
+  const cv::Size size(240, 100);
+  const Eigen::Vector2d epipole(140, 50);
+  const double a = 0.002, far_omega = 0.05, far_radius = 38;
+  cv::Mat delta(size, CV_32F), truth(size, CV_32F);
+  for (int y = 0; y < size.height; ++y) {
+    for (int x = 0; x < size.width; ++x) {
+      const double d = (Eigen::Vector2d(x, y) - epipole).norm();
+      delta.at<float>(y, x) = static_cast<float>(d);
+      truth.at<float>(y, x) = static_cast<float>(d < far_radius ? far_omega : a * d);
+    }
+  }
+  cv::Mat background(size, CV_8U, cv::Scalar(255));
+  const cv::Rect object(80, 30, 23, 41), hole(60, 40, 20, 21);
+  background(object).setTo(0);
+  cv::Mat omega = truth.clone();
+  omega(object).setTo(0.9f);  // foreground: must not be used
+  omega(hole).setTo(std::nanf(""));
+  sf::ExtrapolationOptions o;
+  o.both_sides = both_sides;
+  const cv::Mat out = sf::extrapolateOmega(omega, delta, background, epipole, o);
+  double sum = 0;
+  int n = 0;
+  for (int y = hole.y; y < hole.br().y; ++y) {
+    for (int x = hole.x; x < hole.br().x; ++x) {
+      const double d = delta.at<float>(y, x);
+      const double w = out.at<float>(y, x);
+      if (!std::isfinite(w)) return 1e9;
+      sum +=
+          std::abs(sf::disparityFromOmega(d, w) - sf::disparityFromOmega(d, truth.at<float>(y, x)));
+      ++n;
+    }
+  }
+  return sum / n;
+}
+
+TEST(BackgroundFlow, ExtrapolationBesideAnObjectSamplesBothSides) {
+  const double both = extrapolateBesideAnObject(true);
+  const double towards = extrapolateBesideAnObject(false);
+  std::cout << "mean disparity error in the hole: both sides " << both << " px, towards the "
+            << "epipole only " << towards << " px\n";
+  // Beyond p the facade goes on, so the nearest samples are its own.
+  EXPECT_LT(both, 0.3);
+  // The segment alone sees only the far surface (omega / delta overshoots): the paper's search.
+  EXPECT_GT(towards, 2.0);
+}
+
 TEST(BackgroundFlow, SgmExtrapolationAndPlanesOnAStreet) {
   const Street s(forwardDrive());
   cv::Mat foreground = cv::Mat::zeros(s.size, CV_8U);
