@@ -51,8 +51,12 @@ struct SlantedPlaneOptions {
   int rounds = 10;
   int plane_sweeps = 3;  // Gauss-Seidel sweeps of the plane block per round
   double data_huber_px = 1.0;
-  // Weight of pixels whose omega was extrapolated rather than matched (w_p; matched: 1).
-  double extrapolated_weight = 0.5;
+  // Weight of pixels whose omega was extrapolated rather than matched (w_p; matched: 1). 0.5
+  // until the extrapolation sampled both sides of each pixel (thirteenth session); since then
+  // the extrapolated omegas are as good a guide (sf_run --scale 0.5, Fl-bg occ, 0.5 / 0.75 / 1:
+  // validation seed 2002, 24 pairs, 15.52 / 15.29 / 15.29; seed 3003, 12 pairs, 18.61 / 18.40
+  // / 18.26).
+  double extrapolated_weight = 1.0;
   double lambda_data = 1.0;
   double lambda_colour = 1.0, colour_scale = 12.0;  // Lab units
   double lambda_position = 1.0;
