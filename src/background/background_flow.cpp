@@ -321,22 +321,26 @@ namespace {
 
 // The measured vz-ratios (and their deltas) on the line through pixel (x, y) and the epipole,
 // nearest first: the segment towards the epipole, `len` steps of (sx, sy), and with
-// o.both_sides also the ray beyond p, the two walked in lockstep; foreground and unmeasured
-// pixels are skipped, at most o.samples are kept. The paper searches the segment only. Why the
-// ray beyond p too: the background an object hides in image 2 lies on the object's side away from
-// the epipole (a nearer surface moves away from the epipole faster than what is behind it), so
-// the segment crosses the object and samples whatever lies beyond it, often a farther surface
-// near the epipole, whose omega / delta overshoots; on a plane that contains the translation (the
-// road, the facades) omega is proportional to delta along the whole line, and the nearest samples
-// on either side are the likeliest to be on p's own surface.
+// o.both_sides also the ray beyond p, the two walked in lockstep; unmeasured pixels are skipped,
+// at most o.samples are kept. The paper searches the segment only. Why the ray beyond p too: the
+// background an object hides in image 2 lies on the object's side away from the epipole (a
+// nearer surface moves away from the epipole faster than what is behind it), so the segment
+// crosses the object and samples whatever lies beyond it, often a farther surface near the
+// epipole, whose omega / delta overshoots; on a plane that contains the translation (the road,
+// the facades) omega is proportional to delta along the whole line, and the nearest samples on
+// either side are the likeliest to be on p's own surface. For the same reason a foreground
+// pixel ends a side's walk with o.stop_at_foreground (the paper excludes foreground pixels and
+// walks on); a pixel left without samples is the slanted planes' to fill.
 void collectLineSamples(const cv::Mat& omega, const cv::Mat& delta, const cv::Mat& background,
                         int x, int y, double sx, double sy, int len, const ExtrapolationOptions& o,
                         std::vector<double>& ds, std::vector<double>& ws) {
   ds.clear();
   ws.clear();
-  // -1: (qx, qy) is outside the image; otherwise whether the walk goes on.
+  // -1: (qx, qy) is outside the image, -2: a foreground pixel that ends the walk; otherwise
+  // whether the walk goes on.
   const auto sample = [&](int qx, int qy) {
     if (qx < 0 || qy < 0 || qx >= omega.cols || qy >= omega.rows) return -1;
+    if (o.stop_at_foreground && !background.at<uchar>(qy, qx)) return -2;
     const float w = omega.at<float>(qy, qx);
     if (background.at<uchar>(qy, qx) && std::isfinite(w)) {
       ds.push_back(delta.at<float>(qy, qx));
@@ -355,7 +359,7 @@ void collectLineSamples(const cv::Mat& omega, const cv::Mat& delta, const cv::Ma
         // The epipole may lie outside the image: a first step outside is skipped, but the
         // segment never re-enters once it has left towards an outside epipole.
         if (r == 0) return;
-        if (r < 0 && t > 1) towards = false;
+        if (r == -2 || (r < 0 && t > 1)) towards = false;
       }
     }
     if (away) {
@@ -704,6 +708,7 @@ BackgroundFlowResult estimateBackgroundFlow(
   eo.min_spread_px = o.extrapolation_min_spread_px;
   eo.model = o.extrapolation_model;
   eo.both_sides = o.extrapolation_both_sides;
+  eo.stop_at_foreground = o.extrapolation_stop_at_foreground;
   eo.omega_min = r.omega_labels.front();
   eo.omega_max = r.omega_labels.back();
   r.omega_extrapolated =

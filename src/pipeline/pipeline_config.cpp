@@ -120,6 +120,10 @@ void addPipelineArguments(CliArgs& args) {
               "vz-ratio samples from both sides of the pixel on its line through the epipole, "
               "nearest first, or from the segment towards the epipole only (the paper)",
               false, d.background.extrapolation_both_sides ? "both" : "towards")
+      .option("extrapolation-foreground", "stop|skip",
+              "a foreground pixel ends the extrapolation's walk along the line, or is skipped "
+              "(the paper)",
+              false, d.background.extrapolation_stop_at_foreground ? "stop" : "skip")
       .option("object-min-threshold", "PX",
               "objects' RANSAC threshold at least this many input-image pixels (0 = off)", false,
               std::to_string(d.object_min_threshold_input_px))
@@ -193,6 +197,8 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   o.background.extrapolation_model = parseExtrapolationModel(args.get("extrapolation-model"));
   o.background.extrapolation_both_sides =
       twoWayChoice(args, "extrapolation-sides", "both", "towards");
+  o.background.extrapolation_stop_at_foreground =
+      twoWayChoice(args, "extrapolation-foreground", "stop", "skip");
   o.object_scales = parseScales(args.get("object-scales"));
   o.object_planes = twoWayChoice(args, "object-fill", "planes", "epic");
   o.object.disparity_margin_px = static_cast<float>(args.getDouble("disparity-margin"));

@@ -567,6 +567,12 @@ void FlowNodelet::configCb(SemanticFlowConfig& c, uint32_t) {
     c.extrapolation_sides = "both";
   }
   o.background.extrapolation_both_sides = c.extrapolation_sides == "both";
+  if (c.extrapolation_foreground != "stop" && c.extrapolation_foreground != "skip") {
+    ROS_WARN("semantic_flow: extrapolation_foreground must be stop or skip (got '%s'); using stop",
+             c.extrapolation_foreground.c_str());
+    c.extrapolation_foreground = "stop";
+  }
+  o.background.extrapolation_stop_at_foreground = c.extrapolation_foreground == "stop";
   o.sift_at_input_resolution = c.sift_at_input_resolution;
   try {
     o.background.geometry = parseBackgroundGeometry(c.background_geometry);

@@ -200,10 +200,12 @@ TEST(BackgroundFlow, OmegaFlowOmegaRoundTripOnExactGeometry) {
 // extrapolation must skip, and the extrapolation's mean / worst disparity error (px) on them.
 struct ExtrapolationCase {
   double mean = 0, worst = 0;
-  int n = 0, filled = 0;
+  int n = 0, filled = 0, finite = 0;
+  int unfilled_clear = 0;  // left unfilled though their segment misses the foreground box
   bool all_finite = true, measured_kept = true;
 };
-ExtrapolationCase extrapolateRoad(sf::ExtrapolationModel model, double noise_px) {
+ExtrapolationCase extrapolateRoad(sf::ExtrapolationModel model, double noise_px,
+                                  bool stop_at_foreground = false) {
   const Street s(forwardDrive());
   const sf::EpipolarLineField field(s.F(), s.size, s.K);
   const cv::Mat truth = s.omegaMap();
@@ -241,11 +243,13 @@ ExtrapolationCase extrapolateRoad(sf::ExtrapolationModel model, double noise_px)
   missing(cv::Rect(0, 80, 90, 40)).setTo(255);
   omega.setTo(std::nanf(""), missing);
   cv::Mat background = road.clone();
-  background(cv::Rect(150, 85, 40, 12)).setTo(0);
-  omega(cv::Rect(150, 85, 40, 12)).setTo(0.9f);  // foreground: must not be used
+  const cv::Rect box(150, 85, 40, 12);
+  background(box).setTo(0);
+  omega(box).setTo(0.9f);  // foreground: must not be used
   const Eigen::Vector3d e1 = sf::epipoles(s.F()).e1;
   sf::ExtrapolationOptions o;
   o.model = model;
+  o.stop_at_foreground = stop_at_foreground;
   ExtrapolationCase c;
   const cv::Mat out =
       sf::extrapolateOmega(omega, delta, background, e1.head<2>() / e1.z(), o, &c.filled);
@@ -261,15 +265,20 @@ ExtrapolationCase extrapolateRoad(sf::ExtrapolationModel model, double noise_px)
       ++c.n;
       if (!std::isfinite(out.at<float>(y, x))) {
         c.all_finite = false;
+        // Not filled: its segment to the epipole should run into the foreground box.
+        cv::Point a(x, y), b(static_cast<int>(std::lround(e1.x() / e1.z())),
+                             static_cast<int>(std::lround(e1.y() / e1.z())));
+        if (!cv::clipLine(box, a, b)) ++c.unfilled_clear;
         continue;
       }
+      ++c.finite;
       const double w = out.at<float>(y, x), t = truth.at<float>(y, x), d = delta.at<float>(y, x);
       const double e = std::abs(sf::disparityFromOmega(d, w) - sf::disparityFromOmega(d, t));
       c.worst = std::max(c.worst, e);
       sum += e;
     }
   }
-  c.mean = c.n ? sum / c.n : 0;
+  c.mean = c.finite ? sum / c.finite : 0;
   c.measured_kept = out.at<float>(75, 200) == omega.at<float>(75, 200);
   return c;
 }
@@ -278,11 +287,19 @@ TEST(BackgroundFlow, ExtrapolationRecoversAPlane) {
   for (const auto model :
        {sf::ExtrapolationModel::kAffine, sf::ExtrapolationModel::kProportional}) {
     SCOPED_TRACE(sf::toString(model));
+    // Skipping the foreground every pixel gets samples; stopping at it, the pixels whose
+    // segment meets the foreground box first have none (the planes fill them).
+    const ExtrapolationCase stopped = extrapolateRoad(model, 0.0, true);
+    EXPECT_EQ(stopped.unfilled_clear, 0);
+    EXPECT_GT(stopped.finite, stopped.n / 2);
+    EXPECT_LT(stopped.finite, stopped.n);
     const ExtrapolationCase c = extrapolateRoad(model, 0.0);
     EXPECT_TRUE(c.all_finite);
     EXPECT_GE(c.filled, c.n);
     EXPECT_GT(c.n, 2000);
     EXPECT_TRUE(c.measured_kept);
+    // Where it fills, stopping gives what skipping gives: the same samples up to the box.
+    EXPECT_LE(stopped.mean, c.mean + 0.05);
     if (model == sf::ExtrapolationModel::kAffine) {
       // A plane's omega is affine in delta along each line; what remains is the samples'
       // rounding to pixels off the exact line (up to 0.5 px across it), amplified by
@@ -311,11 +328,16 @@ TEST(BackgroundFlow, ProportionalExtrapolationResistsPatchesOfGrossErrors) {
   EXPECT_LT(proportional.mean, 0.75 * affine.mean) << proportional.mean << " vs " << affine.mean;
 }
 
-// Mean disparity error (px) of the extrapolation in a hole on the outer side of an object: a
-// facade with omega = a delta on the whole line through the epipole, an object between the hole
-// and the epipole, and beyond the object a farther, fronto-parallel surface (constant omega)
-// around the epipole, which is all that the segment towards the epipole reaches.
-double extrapolateBesideAnObject(bool both_sides) {
+// The extrapolation in a hole on the outer side of an object: a facade with omega = a delta on
+// the whole line through the epipole, an object between the hole and the epipole, and beyond the
+// object a farther, fronto-parallel surface (constant omega) around the epipole, which is all
+// that the segment towards the epipole reaches. Mean disparity error (px) over the hole's
+// filled pixels and how many of them were filled.
+struct HoleFill {
+  double mean_error = 0;
+  int filled = 0, pixels = 0;
+};
+HoleFill extrapolateBesideAnObject(bool both_sides, bool stop_at_foreground) {
   const cv::Size size(240, 100);
   const Eigen::Vector2d epipole(140, 50);
   const double a = 0.002, far_omega = 0.05, far_radius = 38;
@@ -335,31 +357,42 @@ double extrapolateBesideAnObject(bool both_sides) {
   omega(hole).setTo(std::nanf(""));
   sf::ExtrapolationOptions o;
   o.both_sides = both_sides;
+  o.stop_at_foreground = stop_at_foreground;
   const cv::Mat out = sf::extrapolateOmega(omega, delta, background, epipole, o);
+  HoleFill f;
   double sum = 0;
-  int n = 0;
   for (int y = hole.y; y < hole.br().y; ++y) {
     for (int x = hole.x; x < hole.br().x; ++x) {
+      ++f.pixels;
       const double d = delta.at<float>(y, x);
       const double w = out.at<float>(y, x);
-      if (!std::isfinite(w)) return 1e9;
+      if (!std::isfinite(w)) continue;
       sum +=
           std::abs(sf::disparityFromOmega(d, w) - sf::disparityFromOmega(d, truth.at<float>(y, x)));
-      ++n;
+      ++f.filled;
     }
   }
-  return sum / n;
+  f.mean_error = f.filled ? sum / f.filled : 0;
+  return f;
 }
 
 TEST(BackgroundFlow, ExtrapolationBesideAnObjectSamplesBothSides) {
-  const double both = extrapolateBesideAnObject(true);
-  const double towards = extrapolateBesideAnObject(false);
-  std::cout << "mean disparity error in the hole: both sides " << both << " px, towards the "
-            << "epipole only " << towards << " px\n";
-  // Beyond p the facade goes on, so the nearest samples are its own.
-  EXPECT_LT(both, 0.3);
-  // The segment alone sees only the far surface (omega / delta overshoots): the paper's search.
-  EXPECT_GT(towards, 2.0);
+  for (const bool stop : {true, false}) {
+    SCOPED_TRACE(stop ? "stop at foreground" : "skip foreground");
+    // Beyond p the facade goes on, so the nearest samples are its own.
+    const HoleFill both = extrapolateBesideAnObject(true, stop);
+    std::cout << "both sides: mean disparity error " << both.mean_error << " px\n";
+    EXPECT_EQ(both.filled, both.pixels);
+    EXPECT_LT(both.mean_error, 0.3);
+  }
+  // The paper's search: the segment alone, across the object, sees only the far surface, whose
+  // omega / delta overshoots.
+  const HoleFill skip = extrapolateBesideAnObject(false, false);
+  std::cout << "towards the epipole, skipping the object: " << skip.mean_error << " px\n";
+  EXPECT_EQ(skip.filled, skip.pixels);
+  EXPECT_GT(skip.mean_error, 2.0);
+  // Stopping at the object, the segment has no samples: the hole is left to the planes.
+  EXPECT_EQ(extrapolateBesideAnObject(false, true).filled, 0);
 }
 
 TEST(BackgroundFlow, SgmExtrapolationAndPlanesOnAStreet) {

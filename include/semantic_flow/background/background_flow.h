@@ -117,7 +117,8 @@ struct BackgroundFlowOptions {
   int extrapolation_min_samples = 6;         // fewer: no prediction (the planes fill it)
   double extrapolation_min_spread_px = 4.0;  // kAffine: delta spread below this: constant model
   ExtrapolationModel extrapolation_model = ExtrapolationModel::kProportional;
-  bool extrapolation_both_sides = true;  // ExtrapolationOptions::both_sides
+  bool extrapolation_both_sides = true;          // ExtrapolationOptions::both_sides
+  bool extrapolation_stop_at_foreground = true;  // ExtrapolationOptions::stop_at_foreground
   // ---- 5. slanted planes
   SlantedPlaneOptions planes;
   // ---- stop early (benchmarking the steps); later outputs stay empty
@@ -258,12 +259,14 @@ struct ExtrapolationOptions {
   // Samples from both sides of p on its line through the epipole, nearest first (false: the
   // segment towards the epipole only, as the paper).
   bool both_sides = true;
+  // A foreground pixel ends the walk on its side (false: it is skipped, as the paper).
+  bool stop_at_foreground = true;
 };
 // Fills the NaN pixels of `omega` (CV_32F) that are background (background != 0) from
 // `options.model` fitted to the measured omegas on p's line through `epipole` (image 1
-// coordinates): the segment towards it, and with both_sides the ray beyond p too; foreground
-// and missing pixels skipped. `delta`: CV_32F per pixel. Returns the filled map; *filled counts
-// the predictions.
+// coordinates): the segment towards it, and with both_sides the ray beyond p too; missing pixels
+// skipped, foreground ones skipped or (stop_at_foreground) ending the walk. `delta`: CV_32F per
+// pixel. Returns the filled map; *filled counts the predictions.
 cv::Mat extrapolateOmega(const cv::Mat& omega, const cv::Mat& delta, const cv::Mat& background,
                          const Eigen::Vector2d& epipole, const ExtrapolationOptions& options,
                          int* filled = nullptr);
