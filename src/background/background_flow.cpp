@@ -672,6 +672,16 @@ BackgroundFlowResult estimateBackgroundFlow(
       r.omega_sgm.at<float>(y + roi.y, x + roi.x) = static_cast<float>(g / (1 + g));
     }
   }
+  if (o.sgm_foreground_margin_px > 0 && !foreground.empty() && cv::countNonZero(foreground) > 0) {
+    const int side = 2 * o.sgm_foreground_margin_px + 1;
+    cv::Mat near;
+    cv::dilate(foreground != 0, near,
+               cv::getStructuringElement(cv::MORPH_ELLIPSE, cv::Size(side, side)));
+    near &= background;
+    near &= r.omega_sgm == r.omega_sgm;  // matched
+    r.near_foreground_dropped = cv::countNonZero(near);
+    r.omega_sgm.setTo(kNaN, near);
+  }
   r.flow_sgm = flowFromOmega(field, r.omega_sgm);
   r.seconds.sgm = since(t0);
   std::ostringstream text;
@@ -692,6 +702,10 @@ BackgroundFlowResult estimateBackgroundFlow(
        << r.omega_labels.front() << ", " << r.omega_labels.back() << "] (delta_ref "
        << r.reference_delta << " px); SGM " << r.sgm_valid << ", LR kept " << r.lr_kept << "/"
        << r.background_pixels;
+  if (r.near_foreground_dropped > 0) {
+    text << ", " << r.near_foreground_dropped << " of them dropped within "
+         << o.sgm_foreground_margin_px << " px of the foreground";
+  }
   r.status = BackgroundStatus::kOk;
   r.status_text = text.str();
   if (!o.run_extrapolation) return r;

@@ -111,6 +111,10 @@ void addPipelineArguments(CliArgs& args) {
               std::to_string(d.mask_erosion_px))
       .option("superpixel-size", "PX", "slanted-plane superpixel size", false,
               std::to_string(d.background.planes.superpixel_size))
+      .option("sgm-foreground-margin", "PX",
+              "background matches within this many processing pixels of an instance mask are "
+              "dropped before the extrapolation (0 = keep them)",
+              false, std::to_string(d.background.sgm_foreground_margin_px))
       .option("extrapolation-samples", "N", "vz-ratio samples towards the epipole (paper: 50)",
               false, std::to_string(d.background.extrapolation_samples))
       .option("extrapolation-model", "proportional|affine",
@@ -193,6 +197,10 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   o.background.cost.aggregation_window = o.aggregation.window;
   o.mask_erosion_px = args.getInt("mask-erosion");
   o.background.planes.superpixel_size = args.getInt("superpixel-size");
+  o.background.sgm_foreground_margin_px = args.getInt("sgm-foreground-margin");
+  if (o.background.sgm_foreground_margin_px < 0) {
+    throw Error("--sgm-foreground-margin must be >= 0");
+  }
   o.background.extrapolation_samples = args.getInt("extrapolation-samples");
   o.background.extrapolation_model = parseExtrapolationModel(args.get("extrapolation-model"));
   o.background.extrapolation_both_sides =

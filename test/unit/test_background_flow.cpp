@@ -425,6 +425,35 @@ TEST(BackgroundFlow, SgmExtrapolationAndPlanesOnAStreet) {
   EXPECT_LT(dense.fl, 3.0) << r.status_text;
 }
 
+TEST(BackgroundFlow, MatchesNextToTheForegroundAreDroppedBeforeTheFill) {
+  const Street s(forwardDrive());
+  cv::Mat foreground = cv::Mat::zeros(s.size, CV_8U);
+  foreground(cv::Rect(200, 60, 40, 25)).setTo(255);
+  sf::BackgroundFlowOptions o;
+  const auto run = [&](int margin) {
+    o.sgm_foreground_margin_px = margin;
+    return sf::estimateBackgroundFlow(s.image(false), s.image(true), s.features(false),
+                                      s.features(true), foreground, s.K, true, o);
+  };
+  const sf::BackgroundFlowResult keep = run(0), drop = run(6);
+  ASSERT_EQ(keep.status, sf::BackgroundStatus::kOk) << keep.status_text;
+  ASSERT_EQ(drop.status, sf::BackgroundStatus::kOk) << drop.status_text;
+  // The band: background pixels within 6 px of the box (an elliptic dilation).
+  cv::Mat band;
+  cv::dilate(foreground, band, cv::getStructuringElement(cv::MORPH_ELLIPSE, cv::Size(13, 13)));
+  band &= foreground == 0;
+  const cv::Mat matched_keep = keep.omega_sgm == keep.omega_sgm;
+  const cv::Mat matched_drop = drop.omega_sgm == drop.omega_sgm;
+  const int in_band = cv::countNonZero(matched_keep & band);
+  EXPECT_GT(in_band, 200);
+  EXPECT_EQ(cv::countNonZero(matched_drop & band), 0);
+  EXPECT_EQ(drop.near_foreground_dropped, in_band);
+  EXPECT_EQ(keep.near_foreground_dropped, 0);
+  // Outside the band the matches are the same, and the band is filled again.
+  EXPECT_EQ(cv::countNonZero((matched_keep != matched_drop) & ~band), 0);
+  EXPECT_EQ(cv::countNonZero(drop.flow_dense.valid & band), cv::countNonZero(band));
+}
+
 TEST(BackgroundFlow, PureRotationIsDegenerateAndUsesTheHomography) {
   const Street s(
       sf::RigidMotion(sf::rotationY(0.02) * sf::rotationX(0.005), Eigen::Vector3d::Zero()));

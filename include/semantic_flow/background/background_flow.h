@@ -112,6 +112,13 @@ struct BackgroundFlowOptions {
   int max_labels = 192;
   float lr_tolerance_px = 1.5f;
   int backward_dilation_px = 4;
+  // Matched pixels of the background within this many pixels of the foreground are dropped
+  // after the left-right check (the extrapolation and the planes fill them): the network's
+  // 19x19 receptive field sees the object there, and SGM spreads the object's vz-ratios into
+  // the background beside it (a foreground-fattening halo that passes the check). Chosen on the
+  // validation scenes (sf_run --scale 0.5, Fl-bg occ; seed 2002 24 pairs / seed 3003 12 pairs):
+  // 0: 15.20 / 17.51, 3: 14.77 / 17.02, 6: 14.76 / 16.87, 9: 15.09 / 16.93, 12: 15.31 / 17.13.
+  int sgm_foreground_margin_px = 6;
   // ---- 4. extrapolation
   int extrapolation_samples = 50;            // the paper: up to 50
   int extrapolation_min_samples = 6;         // fewer: no prediction (the planes fill it)
@@ -179,9 +186,10 @@ struct BackgroundFlowResult {
   BackgroundTimings seconds;
   int sift_matches = 0;  // ratio-test matches on the background
   int background_pixels = 0;
-  int sgm_valid = 0;     // forward SGM labels
-  int lr_kept = 0;       // after the left-right check
-  int extrapolated = 0;  // pixels filled by the extrapolation
+  int sgm_valid = 0;                // forward SGM labels
+  int lr_kept = 0;                  // after the left-right check
+  int near_foreground_dropped = 0;  // matched, then dropped by sgm_foreground_margin_px
+  int extrapolated = 0;             // pixels filled by the extrapolation
 };
 
 // Images in which to look for the SIFT matches when the flow is computed on a reduced copy (the
