@@ -115,8 +115,9 @@ void addPipelineArguments(CliArgs& args) {
               "background matches within this many processing pixels of an instance mask are "
               "dropped before the extrapolation (0 = keep them)",
               false, std::to_string(d.background.sgm_foreground_margin_px))
-      .option("extrapolation-samples", "N", "vz-ratio samples towards the epipole (paper: 50)",
-              false, std::to_string(d.background.extrapolation_samples))
+      .option("extrapolation-samples", "N",
+              "vz-ratio samples on the line through the epipole (paper: 50)", false,
+              std::to_string(d.background.extrapolation_samples))
       .option("extrapolation-model", "proportional|affine",
               "missing vz-ratios from omega = a delta (the paper) or a line a delta + b", false,
               toString(d.background.extrapolation_model))

@@ -209,6 +209,17 @@ constexpr double kEgoDisagreementWarnDeg = 10.0;
 // mask's centroid at this depth (cloud units).
 constexpr double kUnplacedMarkerDepth = 10.0;
 
+// A two-valued string parameter: true for `yes`; anything but `yes` or `no` is reset to `yes`
+// with a warning (dynamic_reconfigure's enums do not stop a typo from the command line).
+bool twoWayParam(std::string& value, const char* name, const char* yes, const char* no) {
+  if (value != yes && value != no) {
+    ROS_WARN("semantic_flow: %s must be %s or %s (got '%s'); using %s", name, yes, no,
+             value.c_str(), yes);
+    value = yes;
+  }
+  return value == yes;
+}
+
 double angleDeg(const Eigen::Vector3d& a, const Eigen::Vector3d& b) {
   return std::acos(std::clamp(a.normalized().dot(b.normalized()), -1.0, 1.0)) * 180.0 / M_PI;
 }
@@ -543,12 +554,7 @@ void FlowNodelet::configCb(SemanticFlowConfig& c, uint32_t) {
   }
   o.object.cost.cost_per_score = static_cast<float>(c.cost_units_per_score);
   o.background.cost.cost_per_score = static_cast<float>(c.cost_units_per_score);
-  if (c.object_fill != "planes" && c.object_fill != "epic") {
-    ROS_WARN("semantic_flow: object_fill must be planes or epic (got '%s'); using planes",
-             c.object_fill.c_str());
-    c.object_fill = "planes";
-  }
-  o.object_planes = c.object_fill == "planes";
+  o.object_planes = twoWayParam(c.object_fill, "object_fill", "planes", "epic");
   o.object.fundamental.inlier_threshold_px = c.ransac_threshold_px;
   o.background.fundamental.inlier_threshold_px = c.ransac_threshold_px;
   o.mask_erosion_px = c.mask_erosion_px;
@@ -562,18 +568,10 @@ void FlowNodelet::configCb(SemanticFlowConfig& c, uint32_t) {
     c.extrapolation_model = "proportional";
     o.background.extrapolation_model = ExtrapolationModel::kProportional;
   }
-  if (c.extrapolation_sides != "both" && c.extrapolation_sides != "towards") {
-    ROS_WARN("semantic_flow: extrapolation_sides must be both or towards (got '%s'); using both",
-             c.extrapolation_sides.c_str());
-    c.extrapolation_sides = "both";
-  }
-  o.background.extrapolation_both_sides = c.extrapolation_sides == "both";
-  if (c.extrapolation_foreground != "stop" && c.extrapolation_foreground != "skip") {
-    ROS_WARN("semantic_flow: extrapolation_foreground must be stop or skip (got '%s'); using stop",
-             c.extrapolation_foreground.c_str());
-    c.extrapolation_foreground = "stop";
-  }
-  o.background.extrapolation_stop_at_foreground = c.extrapolation_foreground == "stop";
+  o.background.extrapolation_both_sides =
+      twoWayParam(c.extrapolation_sides, "extrapolation_sides", "both", "towards");
+  o.background.extrapolation_stop_at_foreground =
+      twoWayParam(c.extrapolation_foreground, "extrapolation_foreground", "stop", "skip");
   o.sift_at_input_resolution = c.sift_at_input_resolution;
   try {
     o.background.geometry = parseBackgroundGeometry(c.background_geometry);
