@@ -672,14 +672,23 @@ BackgroundFlowResult estimateBackgroundFlow(
       r.omega_sgm.at<float>(y + roi.y, x + roi.x) = static_cast<float>(g / (1 + g));
     }
   }
-  if (o.sgm_foreground_margin_px > 0 && !foreground.empty() && cv::countNonZero(foreground) > 0) {
-    const int side = 2 * o.sgm_foreground_margin_px + 1;
-    cv::Mat near;
-    cv::dilate(foreground != 0, near,
-               cv::getStructuringElement(cv::MORPH_ELLIPSE, cv::Size(side, side)));
+  {
+    cv::Mat near = cv::Mat::zeros(size, CV_8U);
+    if (o.sgm_foreground_margin_px > 0 && !foreground.empty()) {
+      const int side = 2 * o.sgm_foreground_margin_px + 1;
+      cv::dilate(foreground != 0, near,
+                 cv::getStructuringElement(cv::MORPH_ELLIPSE, cv::Size(side, side)));
+    }
+    const int b = std::min({o.sgm_border_margin_px, size.width / 2, size.height / 2});
+    if (b > 0) {
+      near.rowRange(0, b).setTo(255);
+      near.rowRange(size.height - b, size.height).setTo(255);
+      near.colRange(0, b).setTo(255);
+      near.colRange(size.width - b, size.width).setTo(255);
+    }
     near &= background;
     near &= r.omega_sgm == r.omega_sgm;  // matched
-    r.near_foreground_dropped = cv::countNonZero(near);
+    r.margin_dropped = cv::countNonZero(near);
     r.omega_sgm.setTo(kNaN, near);
   }
   r.flow_sgm = flowFromOmega(field, r.omega_sgm);
@@ -702,9 +711,9 @@ BackgroundFlowResult estimateBackgroundFlow(
        << r.omega_labels.front() << ", " << r.omega_labels.back() << "] (delta_ref "
        << r.reference_delta << " px); SGM " << r.sgm_valid << ", LR kept " << r.lr_kept << "/"
        << r.background_pixels;
-  if (r.near_foreground_dropped > 0) {
-    text << ", " << r.near_foreground_dropped << " of them dropped within "
-         << o.sgm_foreground_margin_px << " px of the foreground";
+  if (r.margin_dropped > 0) {
+    text << ", " << r.margin_dropped << " of them dropped within " << o.sgm_foreground_margin_px
+         << " px of the foreground or " << o.sgm_border_margin_px << " px of the border";
   }
   r.status = BackgroundStatus::kOk;
   r.status_text = text.str();

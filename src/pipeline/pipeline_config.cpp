@@ -115,6 +115,10 @@ void addPipelineArguments(CliArgs& args) {
               "background matches within this many processing pixels of an instance mask are "
               "dropped before the extrapolation (0 = keep them)",
               false, std::to_string(d.background.sgm_foreground_margin_px))
+      .option("sgm-border-margin", "PX",
+              "background matches within this many processing pixels of the image border are "
+              "dropped before the extrapolation (0 = keep them)",
+              false, std::to_string(d.background.sgm_border_margin_px))
       .option("extrapolation-samples", "N",
               "vz-ratio samples on the line through the epipole (paper: 50)", false,
               std::to_string(d.background.extrapolation_samples))
@@ -199,8 +203,9 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   o.mask_erosion_px = args.getInt("mask-erosion");
   o.background.planes.superpixel_size = args.getInt("superpixel-size");
   o.background.sgm_foreground_margin_px = args.getInt("sgm-foreground-margin");
-  if (o.background.sgm_foreground_margin_px < 0) {
-    throw Error("--sgm-foreground-margin must be >= 0");
+  o.background.sgm_border_margin_px = args.getInt("sgm-border-margin");
+  if (o.background.sgm_foreground_margin_px < 0 || o.background.sgm_border_margin_px < 0) {
+    throw Error("--sgm-foreground-margin and --sgm-border-margin must be >= 0");
   }
   o.background.extrapolation_samples = args.getInt("extrapolation-samples");
   o.background.extrapolation_model = parseExtrapolationModel(args.get("extrapolation-model"));

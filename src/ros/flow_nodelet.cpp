@@ -560,6 +560,7 @@ void FlowNodelet::configCb(SemanticFlowConfig& c, uint32_t) {
   o.mask_erosion_px = c.mask_erosion_px;
   o.background.planes.superpixel_size = c.superpixel_size;
   o.background.sgm_foreground_margin_px = c.sgm_foreground_margin_px;
+  o.background.sgm_border_margin_px = c.sgm_border_margin_px;
   o.background.extrapolation_samples = c.extrapolation_samples;
   try {
     o.background.extrapolation_model = parseExtrapolationModel(c.extrapolation_model);

@@ -425,11 +425,12 @@ TEST(BackgroundFlow, SgmExtrapolationAndPlanesOnAStreet) {
   EXPECT_LT(dense.fl, 3.0) << r.status_text;
 }
 
-TEST(BackgroundFlow, MatchesNextToTheForegroundAreDroppedBeforeTheFill) {
+TEST(BackgroundFlow, MatchesNextToTheForegroundOrTheBorderAreDroppedBeforeTheFill) {
   const Street s(forwardDrive());
   cv::Mat foreground = cv::Mat::zeros(s.size, CV_8U);
   foreground(cv::Rect(200, 60, 40, 25)).setTo(255);
   sf::BackgroundFlowOptions o;
+  o.sgm_border_margin_px = 0;  // the mask's band alone (the border's: below)
   const auto run = [&](int margin) {
     o.sgm_foreground_margin_px = margin;
     return sf::estimateBackgroundFlow(s.image(false), s.image(true), s.features(false),
@@ -447,11 +448,23 @@ TEST(BackgroundFlow, MatchesNextToTheForegroundAreDroppedBeforeTheFill) {
   const int in_band = cv::countNonZero(matched_keep & band);
   EXPECT_GT(in_band, 200);
   EXPECT_EQ(cv::countNonZero(matched_drop & band), 0);
-  EXPECT_EQ(drop.near_foreground_dropped, in_band);
-  EXPECT_EQ(keep.near_foreground_dropped, 0);
+  EXPECT_EQ(drop.margin_dropped, in_band);
+  EXPECT_EQ(keep.margin_dropped, 0);
   // Outside the band the matches are the same, and the band is filled again.
   EXPECT_EQ(cv::countNonZero((matched_keep != matched_drop) & ~band), 0);
   EXPECT_EQ(cv::countNonZero(drop.flow_dense.valid & band), cv::countNonZero(band));
+
+  // The border's band: its matches go too, the rest stays.
+  o.sgm_border_margin_px = 6;
+  const sf::BackgroundFlowResult edge = run(0);
+  ASSERT_EQ(edge.status, sf::BackgroundStatus::kOk) << edge.status_text;
+  cv::Mat border(s.size, CV_8U, cv::Scalar(255));
+  border(cv::Rect(6, 6, s.size.width - 12, s.size.height - 12)).setTo(0);
+  const cv::Mat matched_edge = edge.omega_sgm == edge.omega_sgm;
+  EXPECT_GT(cv::countNonZero(matched_keep & border), 200);
+  EXPECT_EQ(cv::countNonZero(matched_edge & border), 0);
+  EXPECT_EQ(edge.margin_dropped, cv::countNonZero(matched_keep & border));
+  EXPECT_EQ(cv::countNonZero((matched_keep != matched_edge) & ~border), 0);
 }
 
 TEST(BackgroundFlow, PureRotationIsDegenerateAndUsesTheHomography) {

@@ -119,6 +119,10 @@ struct BackgroundFlowOptions {
   // validation scenes (sf_run --scale 0.5, Fl-bg occ; seed 2002 24 pairs / seed 3003 12 pairs):
   // 0: 15.20 / 17.51, 3: 14.77 / 17.02, 6: 14.76 / 16.87, 9: 15.09 / 16.93, 12: 15.31 / 17.13.
   int sgm_foreground_margin_px = 6;
+  // The same within this many pixels of the image border, where the receptive field reaches
+  // into the network's zero padding: 0 / 3 / 6 / 9 / 12 px gave 14.76 / 14.18 / 14.03 / 14.04
+  // / 14.20 and 16.87 / 16.65 / 16.55 / 16.69 / 17.20 on the same two validation sets.
+  int sgm_border_margin_px = 6;
   // ---- 4. extrapolation
   int extrapolation_samples = 50;            // the paper: up to 50
   int extrapolation_min_samples = 6;         // fewer: no prediction (the planes fill it)
@@ -186,10 +190,10 @@ struct BackgroundFlowResult {
   BackgroundTimings seconds;
   int sift_matches = 0;  // ratio-test matches on the background
   int background_pixels = 0;
-  int sgm_valid = 0;                // forward SGM labels
-  int lr_kept = 0;                  // after the left-right check
-  int near_foreground_dropped = 0;  // matched, then dropped by sgm_foreground_margin_px
-  int extrapolated = 0;             // pixels filled by the extrapolation
+  int sgm_valid = 0;       // forward SGM labels
+  int lr_kept = 0;         // after the left-right check
+  int margin_dropped = 0;  // matched, then dropped by sgm_foreground / border_margin_px
+  int extrapolated = 0;    // pixels filled by the extrapolation
 };
 
 // Images in which to look for the SIFT matches when the flow is computed on a reduced copy (the
