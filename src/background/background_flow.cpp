@@ -105,6 +105,55 @@ std::vector<double> sampleValues(const cv::Mat& values, const cv::Mat& mask, int
   return v;
 }
 
+// The per-pixel factor n(p) of BackgroundFlowOptions::LabelFrame: label h means g = h * n(p).
+// 1 everywhere for kOmega.
+//
+// Why kPlanesThroughEpipole: a plane that contains the translation direction t has its vanishing
+// line through the epipole (the image of the point at infinity along t), and 1 / Z is affine in
+// the image and zero on that line, so its vz-ratio is omega = a u + b v, (u, v) the offset of the
+// de-rotated pixel from the epipole. The road and the pavements are such planes with a = 0
+// (omega proportional to v): with plain vz-ratio labels SGM has to step one label every two or
+// three pixels down each column of the near road, P1 at every step, and on texture-less asphalt
+// the smoothness wins and holds the road too far. The facades along the street have b = 0
+// (omega proportional to u), the same along the rows. With n proportional to v in the wedge
+// below the epipole (the road's) and to |u| beside it (the facades'), both are runs of one label.
+// The wedge's edge v = wall_slope |u| lies below a facade's foot when the facade stands more than
+// camera height / wall_slope to the side (11 m for a 1.65 m camera and 0.15), so nearer facades'
+// lower parts and the pavements fall in the road's wedge. Near the epipole n is held at
+// min_offset (a surface seen there, the far end of the street, is nearly fronto-parallel);
+// above it the facades' |u| term applies and the sky's g is zero in any frame. First order in
+// omega: g, not omega, is proportional to n (within 25 % for the omega < 0.2 of a drive).
+cv::Mat labelNormalisation(const EpipolarLineField& field, cv::Size size, const cv::Mat& region,
+                           BackgroundFlowOptions::LabelFrame frame,
+                           const BackgroundFlowOptions& o) {
+  cv::Mat n(size, CV_32F, cv::Scalar(1));
+  if (frame != BackgroundFlowOptions::LabelFrame::kPlanesThroughEpipole) return n;
+  const Eigen::Vector2d e = field.epipole();
+  const double min_offset = std::max(1.0, o.min_offset_width * size.width);
+  cv::parallel_for_(cv::Range(0, size.height), [&](const cv::Range& r) {
+    for (int y = r.start; y < r.end; ++y) {
+      for (int x = 0; x < size.width; ++x) {
+        const Eigen::Vector2d d = field.rotated(Eigen::Vector2d(x, y)) - e;
+        n.at<float>(y, x) =
+            static_cast<float>(std::max({d.y(), o.wall_slope * std::abs(d.x()), min_offset}));
+      }
+    }
+  });
+  // Normalised at the same percentile as the label spacing's reference delta, so that h has
+  // the scale of g there.
+  std::vector<double> v = sampleValues(n, region, 4);
+  const double ref = v.empty() ? 1.0 : std::max(percentile(v, o.reference_delta_percentile), 1e-6);
+  n *= 1.0 / ref;
+  return n;
+}
+
+// The value of `m` (CV_32F) at the pixel nearest to p, clamped to the image.
+float valueAt(const cv::Mat& m, const Eigen::Vector2d& p) {
+  const int x = std::clamp(static_cast<int>(std::lround(p.x())), 0, m.cols - 1);
+  const int y = std::clamp(static_cast<int>(std::lround(p.y())), 0, m.rows - 1);
+  return m.at<float>(y, x);
+}
+
 FlowField homographyFlow(const Eigen::Matrix3d& H, const cv::Mat& background) {
   FlowField f(cv::Mat(background.size(), CV_32FC2, cv::Scalar(0, 0)), background.clone());
   for (int y = 0; y < background.rows; ++y) {
@@ -426,6 +475,26 @@ BackgroundFlowOptions::Geometry parseBackgroundGeometry(const std::string& name)
   throw Error("background geometry must be F, E or best (got '" + name + "')");
 }
 
+BackgroundFlowOptions::LabelFrame parseLabelFrame(const std::string& name) {
+  using Frame = BackgroundFlowOptions::LabelFrame;
+  if (name == "omega") return Frame::kOmega;
+  if (name == "planes") return Frame::kPlanesThroughEpipole;
+  if (name == "auto") return Frame::kAuto;
+  throw Error("background labels must be omega, planes or auto (got '" + name + "')");
+}
+
+const char* toString(BackgroundFlowOptions::LabelFrame f) {
+  switch (f) {
+    case BackgroundFlowOptions::LabelFrame::kOmega:
+      return "omega";
+    case BackgroundFlowOptions::LabelFrame::kPlanesThroughEpipole:
+      return "planes";
+    case BackgroundFlowOptions::LabelFrame::kAuto:
+      return "auto";
+  }
+  return "?";
+}
+
 namespace {
 
 struct CheckScores {
@@ -609,14 +678,23 @@ BackgroundFlowResult estimateBackgroundFlow(
     return r;
   }
   r.delta = deltaMap(field, size);
-  std::vector<double> g_fwd, g_bwd;
+  // Labels h with g = h * n(p) (LabelFrame); the search's per-pixel scale delta * n.
+  r.label_frame = o.label_frame != BackgroundFlowOptions::LabelFrame::kAuto
+                      ? o.label_frame
+                      : (!foreground.empty() && cv::countNonZero(foreground) > 0
+                             ? BackgroundFlowOptions::LabelFrame::kPlanesThroughEpipole
+                             : BackgroundFlowOptions::LabelFrame::kOmega);
+  const cv::Mat norm1 = labelNormalisation(field, size, background, r.label_frame, o);
+  std::vector<double> g_fwd, h_fwd;
   for (size_t i = 0; i < p1.size(); ++i) {
     if (!inliers[i]) continue;
     const Eigen::Vector2d a(p1[i].x, p1[i].y), b(p2[i].x, p2[i].y);
     // Near the epipole g = d / delta is mostly the matches' noise: the range uses matches at
     // least range_min_delta_px away from it.
     const double da = field.delta(a);
-    if (da >= o.range_min_delta_px) g_fwd.push_back(field.disparity(a, b) / da);
+    if (da < o.range_min_delta_px) continue;
+    g_fwd.push_back(field.disparity(a, b) / da);
+    h_fwd.push_back(g_fwd.back() / valueAt(norm1, a));
   }
   if (g_fwd.empty()) {
     r.status = BackgroundStatus::kFailed;
@@ -624,13 +702,22 @@ BackgroundFlowResult estimateBackgroundFlow(
     return r;
   }
   const std::vector<float> steps =
-      omegaSteps(g_fwd, sampleValues(r.delta, background, 4), o, &r.reference_delta);
+      omegaSteps(h_fwd, sampleValues(r.delta.mul(norm1), background, 4), o, &r.reference_delta);
   for (float g : steps) r.omega_labels.push_back(g / (1 + g));
+  {
+    double n_max = 1;
+    cv::minMaxLoc(norm1, nullptr, &n_max, nullptr, nullptr, background);
+    const double lo = steps.front() * (steps.front() < 0 ? n_max : 1.0);
+    const double hi = steps.back() * (steps.back() > 0 ? n_max : 1.0);
+    r.omega_min = static_cast<float>(lo / (1 + lo));
+    r.omega_max = static_cast<float>(hi / (1 + hi));
+  }
   if (on_geometry) on_geometry(r.F_used);
 
   // ---- 3. SGM over omega, forward and backward, LR check
   const cv::Rect roi = cv::boundingRect(background);
-  const EpipolarSearch search = makeEpipolarSearch(field, roi, background(roi), steps, true);
+  EpipolarSearch search = makeEpipolarSearch(field, roi, background(roi), steps, true);
+  search.scale = search.scale.mul(norm1(roi));
   auto make_backward = [&](const cv::Mat& mask2) {
     const EpipolarLineField back(r.F_used.transpose(), size, K, mask2);
     const cv::Rect roi2 = cv::boundingRect(mask2);
@@ -646,19 +733,24 @@ BackgroundFlowResult estimateBackgroundFlow(
                                 disparitySteps(d.front() - 12.f, d.back() + 12.f, o.max_labels),
                                 false);
     }
+    const cv::Mat norm2 = labelNormalisation(back, size, mask2, r.label_frame, o);
     std::vector<double> gb, deltas;
     for (size_t i = 0; i < p1.size(); ++i) {
       if (!inliers[i]) continue;
       const Eigen::Vector2d a(p2[i].x, p2[i].y), b(p1[i].x, p1[i].y);
       const double da = back.delta(a);
-      if (da >= o.range_min_delta_px) gb.push_back(back.disparity(a, b) / da);
+      if (da >= o.range_min_delta_px) gb.push_back(back.disparity(a, b) / da / valueAt(norm2, a));
     }
     for (int y = 0; y < size.height; y += 4)
       for (int x = 0; x < size.width; x += 4)
-        if (mask2.at<uchar>(y, x)) deltas.push_back(back.delta(Eigen::Vector2d(x, y)));
+        if (mask2.at<uchar>(y, x))
+          deltas.push_back(back.delta(Eigen::Vector2d(x, y)) * norm2.at<float>(y, x));
     if (deltas.empty()) deltas.push_back(r.reference_delta);
     if (gb.empty()) gb.push_back(0.0);
-    return makeEpipolarSearch(back, roi2, mask2(roi2), omegaSteps(gb, deltas, o, nullptr), true);
+    EpipolarSearch s2 =
+        makeEpipolarSearch(back, roi2, mask2(roi2), omegaSteps(gb, deltas, o, nullptr), true);
+    s2.scale = s2.scale.mul(norm2(roi2));
+    return s2;
   };
   const BidirectionalSgmResult both = sgmWithLeftRightCheck(
       f1, f2, search, make_backward, o.cost, o.sgm, o.lr_tolerance_px, o.backward_dilation_px);
@@ -668,7 +760,7 @@ BackgroundFlowResult estimateBackgroundFlow(
     for (int x = 0; x < roi.width; ++x) {
       const float l = both.kept.at<float>(y, x);
       if (!(l >= 0) || !search.mask.at<uchar>(y, x)) continue;
-      const double g = gOfLabel(steps, l);
+      const double g = gOfLabel(steps, l) * norm1.at<float>(y + roi.y, x + roi.x);
       r.omega_sgm.at<float>(y + roi.y, x + roi.x) = static_cast<float>(g / (1 + g));
     }
   }
@@ -707,8 +799,10 @@ BackgroundFlowResult estimateBackgroundFlow(
          << (use_e ? r.essential.num_inliers : r.fit.num_inliers) << "/" << p1.size()
          << " SIFT matches; epipole (";
   }
-  text << r.epipole.x() << ", " << r.epipole.y() << "); " << steps.size() << " omega labels ["
-       << r.omega_labels.front() << ", " << r.omega_labels.back() << "] (delta_ref "
+  text << r.epipole.x() << ", " << r.epipole.y() << "); " << steps.size() << " "
+       << (r.label_frame == BackgroundFlowOptions::LabelFrame::kOmega ? "omega"
+                                                                      : "plane-normalised")
+       << " labels, omega [" << r.omega_min << ", " << r.omega_max << "] (delta_ref "
        << r.reference_delta << " px); SGM " << r.sgm_valid << ", LR kept " << r.lr_kept << "/"
        << r.background_pixels;
   if (r.margin_dropped > 0) {
@@ -732,8 +826,8 @@ BackgroundFlowResult estimateBackgroundFlow(
   eo.model = o.extrapolation_model;
   eo.both_sides = o.extrapolation_both_sides;
   eo.stop_at_foreground = o.extrapolation_stop_at_foreground;
-  eo.omega_min = r.omega_labels.front();
-  eo.omega_max = r.omega_labels.back();
+  eo.omega_min = r.omega_min;
+  eo.omega_max = r.omega_max;
   r.omega_extrapolated =
       extrapolateOmega(r.omega_sgm, r.delta, background, epipole1, eo, &r.extrapolated);
   r.flow_extrapolated = flowFromOmega(field, r.omega_extrapolated);
@@ -750,7 +844,7 @@ BackgroundFlowResult estimateBackgroundFlow(
                                                      r.delta, background, depth_sign, o.planes);
   r.omega_dense = planes.omega.clone();
   // Planes may leave the label range where they extrapolate; keep omega < 1.
-  cv::min(r.omega_dense, r.omega_labels.back(), r.omega_dense);
+  cv::min(r.omega_dense, r.omega_max, r.omega_dense);
   r.omega_dense.setTo(kNaN, background == 0);
   r.superpixels = planes.labels;
   r.plane_stats = planes.stats;

@@ -119,6 +119,11 @@ void addPipelineArguments(CliArgs& args) {
               "background matches within this many processing pixels of the image border are "
               "dropped before the extrapolation (0 = keep them)",
               false, std::to_string(d.background.sgm_border_margin_px))
+      .option("background-labels", "auto|planes|omega",
+              "background SGM labels: a run of one label is a plane through the epipole (the road, "
+              "the facades) or a constant depth (omega, the paper); auto: planes when instance "
+              "masks are given",
+              false, toString(d.background.label_frame))
       .option("extrapolation-samples", "N",
               "vz-ratio samples on the line through the epipole (paper: 50)", false,
               std::to_string(d.background.extrapolation_samples))
@@ -207,6 +212,7 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   if (o.background.sgm_foreground_margin_px < 0 || o.background.sgm_border_margin_px < 0) {
     throw Error("--sgm-foreground-margin and --sgm-border-margin must be >= 0");
   }
+  o.background.label_frame = parseLabelFrame(args.get("background-labels"));
   o.background.extrapolation_samples = args.getInt("extrapolation-samples");
   o.background.extrapolation_model = parseExtrapolationModel(args.get("extrapolation-model"));
   o.background.extrapolation_both_sides =

@@ -575,6 +575,13 @@ void FlowNodelet::configCb(SemanticFlowConfig& c, uint32_t) {
       twoWayParam(c.extrapolation_foreground, "extrapolation_foreground", "stop", "skip");
   o.sift_at_input_resolution = c.sift_at_input_resolution;
   try {
+    o.background.label_frame = parseLabelFrame(c.background_labels);
+  } catch (const Error& e) {
+    ROS_WARN("semantic_flow: %s; using auto", e.what());
+    c.background_labels = "auto";
+    o.background.label_frame = BackgroundFlowOptions::LabelFrame::kAuto;
+  }
+  try {
     o.background.geometry = parseBackgroundGeometry(c.background_geometry);
   } catch (const Error& e) {
     ROS_WARN("semantic_flow: %s; using best", e.what());

@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <functional>
 #include <random>
 
 #include <opencv2/imgproc.hpp>
@@ -33,6 +34,10 @@ struct Street {
   // cost scale (BackgroundFlowOptions::cost) is set.
   int dim = 16;
   std::vector<Eigen::Vector4d> freq;  // per channel (fx, fy, fz, phase)
+  // Points where this is true have weak features: `flat_contrast` times the usual ones (a
+  // nearly texture-less surface to the matcher; the image, and so SIFT, keeps its texture).
+  std::function<bool(const Eigen::Vector3d&)> flat;
+  double flat_contrast = 0.5;
 
   explicit Street(const sf::RigidMotion& m) : motion(m) {
     K << 180, 0, 159.5, 0, 180, 59.5, 0, 0, 1;
@@ -104,8 +109,10 @@ struct Street {
       for (int x = 0; x < size.width; ++x) {
         const Eigen::Vector3d X = second ? hit2(x, y) : hit1(x, y);
         float* out = f.at(x, y);
+        const double contrast = flat && flat(X) ? flat_contrast : 1.0;
         for (int c = 0; c < dim; ++c)
-          out[c] = static_cast<float>(std::sin(freq[c].head<3>().dot(X) + freq[c](3)) / 2.0);
+          out[c] =
+              static_cast<float>(contrast * std::sin(freq[c].head<3>().dot(X) + freq[c](3)) / 2.0);
       }
     }
     return f;
@@ -423,6 +430,59 @@ TEST(BackgroundFlow, SgmExtrapolationAndPlanesOnAStreet) {
   EXPECT_LT(ext.fl, 3.0) << r.status_text;
   EXPECT_GT(dense.density, 99.0);
   EXPECT_LT(dense.fl, 3.0) << r.status_text;
+}
+
+// A band of the road and of the right facade (8-16 m ahead) with weak features (half the
+// contrast, a quarter of the score contrast). Along the road's columns and the facade's rows
+// the true vz-ratio changes at every few pixels: plain vz-ratio labels have to step there, P1
+// at each step, which the weak scores cannot pay, and the left-right check then rejects what
+// SGM made of the band. Labels normalised to planes through the epipole hold one label along
+// both, so more of the band is matched. Neither lets wrong matches through.
+TEST(BackgroundFlow, PlaneNormalisedLabelsMatchMoreOfAWeaklyTexturedRoadAndFacade) {
+  Street s(forwardDrive());
+  const auto weak = [](const Eigen::Vector3d& X) {
+    return X.z() > 8.0 && X.z() < 16.0 &&
+           (std::abs(X.y() - 1.5) < 1e-6 || std::abs(X.x() - 6.0) < 1e-6);
+  };
+  s.flat = weak;
+  cv::Mat band = cv::Mat::zeros(s.size, CV_8U);
+  for (int y = 0; y < s.size.height; ++y)
+    for (int x = 0; x < s.size.width; ++x)
+      if (weak(s.hit1(x, y))) band.at<uchar>(y, x) = 255;
+  ASSERT_GT(cv::countNonZero(band), 3000);
+  sf::BackgroundFlowOptions o;
+  o.run_extrapolation = false;  // SGM's own output
+  const auto run = [&](sf::BackgroundFlowOptions::LabelFrame frame) {
+    o.label_frame = frame;
+    return sf::estimateBackgroundFlow(s.image(false), s.image(true), s.features(false),
+                                      s.features(true), cv::Mat(), s.K, true, o);
+  };
+  using Frame = sf::BackgroundFlowOptions::LabelFrame;
+  const sf::BackgroundFlowResult omega = run(Frame::kOmega);
+  const sf::BackgroundFlowResult planes = run(Frame::kPlanesThroughEpipole);
+  ASSERT_EQ(omega.status, sf::BackgroundStatus::kOk) << omega.status_text;
+  ASSERT_EQ(planes.status, sf::BackgroundStatus::kOk) << planes.status_text;
+  EXPECT_EQ(planes.label_frame, Frame::kPlanesThroughEpipole);
+  EXPECT_NE(planes.status_text.find("plane-normalised"), std::string::npos);
+  // Without instance masks kAuto keeps the plain labels (the background may hold cars).
+  EXPECT_EQ(run(Frame::kAuto).label_frame, Frame::kOmega);
+  const cv::Mat rest = band == 0;
+  const Score a = score(s, omega.flow_sgm, band, true), b = score(s, planes.flow_sgm, band, true);
+  const Score ra = score(s, omega.flow_sgm, rest, true), rb = score(s, planes.flow_sgm, rest, true);
+  std::cout << "weak band: omega labels Fl " << a.fl << " % at density " << a.density
+            << " %, plane-normalised Fl " << b.fl << " % at " << b.density << " %; elsewhere "
+            << ra.fl << " % at " << ra.density << " % / " << rb.fl << " % at " << rb.density
+            << " %\n";
+  // Measured: 31.7 against 57.5 % of the band matched, none of it wrong.
+  EXPECT_LT(a.density, 45.0);
+  EXPECT_GT(b.density, 50.0);
+  EXPECT_LT(a.fl, 2.0);
+  EXPECT_LT(b.fl, 2.0);
+  // Elsewhere both match nearly everything right (the far wall, at constant depth, is no plane
+  // through the epipole: a few more errors there with normalised labels, 0.6 against 0.07 %).
+  EXPECT_LT(ra.fl, 2.0);
+  EXPECT_LT(rb.fl, 2.0);
+  EXPECT_GT(rb.density, 50.0);
 }
 
 TEST(BackgroundFlow, MatchesNextToTheForegroundOrTheBorderAreDroppedBeforeTheFill) {

@@ -110,6 +110,31 @@ struct BackgroundFlowOptions {
   double range_min_delta_px = 60.0;
   double reference_delta_percentile = 0.75;
   int max_labels = 192;
+  // What one SGM label means at each pixel (labelNormalisation in background_flow.cpp).
+  //  - kOmega: the paper's vz-ratio bins, the same g = omega / (1 - omega) at every pixel, so a
+  //    run of equal labels is a surface at constant depth.
+  //  - kPlanesThroughEpipole: g = h * n(p), n from the pixel's offset (u, v) to the epipole, so
+  //    a run of equal labels h is a plane that contains the translation direction: the road
+  //    below the epipole, the facades beside it. SGM's P1 then no longer holds texture-less
+  //    road and facades at one depth (not in the paper; it follows from its own observation
+  //    that omega is proportional to delta, which the extrapolation uses).
+  //  - kAuto: kPlanesThroughEpipole when the foreground has pixels (instance masks given: what
+  //    is left is the static structure), kOmega otherwise: without masks the background holds
+  //    the cars too, surfaces at nearly constant depth.
+  // Validation (sf_run --scale 0.5, Fl-bg occ; seed 2002 24 pairs / seed 3003 12 pairs):
+  // kOmega 14.03 / 16.55; kPlanesThroughEpipole with wall_slope 0.1 / 0.15 / 0.2 / 0.25 / 0.4
+  // (min offset 20 px) 12.24 / 12.16 / 12.03 / 12.23 / 14.00 and 14.57 / 14.39 / 14.77 /
+  // 15.00 / -; with 0.15 and a min offset of 5 / 10 / 20 / 40 px 12.24 / 11.97 / 12.16 / 12.47
+  // and 14.44 / 14.42 / 14.39 / 14.87. On ../shared/data/kitti without masks (the oncoming car
+  // of toolkit_2015 is then background) planes were worse: Fl-all 12.56 -> 14.68 at half scale.
+  enum class LabelFrame { kOmega, kPlanesThroughEpipole, kAuto };
+  LabelFrame label_frame = LabelFrame::kAuto;
+  // kPlanesThroughEpipole: n(p) = max(v, wall_slope * |u|, min_offset) / its
+  // reference_delta_percentile over the background, min_offset = min_offset_width * the image
+  // width (10 px at 621; the size of the region around the epipole where the labels stay
+  // plain vz-ratios).
+  double wall_slope = 0.15;
+  double min_offset_width = 1.0 / 64;
   float lr_tolerance_px = 1.5f;
   int backward_dilation_px = 4;
   // Matched pixels of the background within this many pixels of the foreground are dropped
@@ -146,6 +171,10 @@ const char* toString(BackgroundStatus s);
 
 // "F" / "E" / "best" (BackgroundFlowOptions::Geometry); throws semantic_flow::Error otherwise.
 BackgroundFlowOptions::Geometry parseBackgroundGeometry(const std::string& name);
+// "omega" / "planes" / "auto" (BackgroundFlowOptions::LabelFrame); throws semantic_flow::Error
+// otherwise.
+BackgroundFlowOptions::LabelFrame parseLabelFrame(const std::string& name);
+const char* toString(BackgroundFlowOptions::LabelFrame f);
 
 // What became of an ego-motion prior (estimateBackgroundFlow's prior_F, e.g. from tf): none
 // given; an extra RANSAC hypothesis that a SIFT sample out-ranked; the best-ranked hypothesis
@@ -178,7 +207,10 @@ struct BackgroundFlowResult {
   bool epipole_at_infinity = false;
   Eigen::Vector3d rotation = Eigen::Vector3d::Zero();  // de-rotation w (rotation vector)
   // Omega labels (see the header comment).
-  std::vector<float> omega_labels;  // omega of each forward label
+  std::vector<float> omega_labels;     // omega of each forward label (at n(p) = 1)
+  float omega_min = 0, omega_max = 0;  // the range the labels cover over the background
+  // The label frame used (kAuto resolved).
+  BackgroundFlowOptions::LabelFrame label_frame = BackgroundFlowOptions::LabelFrame::kOmega;
   double reference_delta = 0;
   // CV_32F image size, NaN where missing (and on foreground pixels).
   cv::Mat omega_sgm, omega_extrapolated, omega_dense;
