@@ -104,6 +104,7 @@ int runSet(const sf::CliArgs& args, const Features& feats, double cost_per_score
   // No network matches here to choose with: F unless E is asked for.
   o.geometry = args.getFlag("use-essential") ? sf::BackgroundFlowOptions::Geometry::kEssential
                                              : sf::BackgroundFlowOptions::Geometry::kFundamental;
+  o.label_frame = sf::parseLabelFrame(args.get("labels"));
   const bool baselines = !args.getFlag("no-baselines");
   Pooled sgm, ext, dense, dis, deep;
   double t_match = 0, t_sgm = 0, t_ext = 0, t_planes = 0, t_feat = 0;
@@ -292,6 +293,10 @@ int main(int argc, char** argv) {
                 "background default; census similarity: 128; default by features)",
                 false, "0");
     args.option("out", "DIR", "write each pair's flows (KITTI PNG: <id>_sgm/_extrapolated/_dense)");
+    args.option("labels", "auto|planes|omega",
+                "what one SGM label means: a plane through the epipole, a constant depth, or "
+                "planes when the set has instance masks",
+                false, "auto");
     args.flag("use-essential", "flow from E (with calib) instead of F");
     args.flag("no-baselines", "skip DIS and DeepFlow");
     if (!args.parse(argc, argv)) return 0;
