@@ -122,7 +122,8 @@ std::vector<double> sampleValues(const cv::Mat& values, const cv::Mat& mask, int
 // lower parts and the pavements fall in the road's wedge. Near the epipole n is held at
 // min_offset (a surface seen there, the far end of the street, is nearly fronto-parallel);
 // above it the facades' |u| term applies and the sky's g is zero in any frame. First order in
-// omega: g, not omega, is proportional to n (within 25 % for the omega < 0.2 of a drive).
+// omega: g = omega / (1 - omega), not omega, is proportional to n, within 25 % where omega < 0.2
+// (labels exactly proportional in omega were no better on the validation scenes: README).
 cv::Mat labelNormalisation(const EpipolarLineField& field, cv::Size size, const cv::Mat& region,
                            BackgroundFlowOptions::LabelFrame frame,
                            const BackgroundFlowOptions& o) {
@@ -707,8 +708,9 @@ BackgroundFlowResult estimateBackgroundFlow(
   {
     double n_max = 1;
     cv::minMaxLoc(norm1, nullptr, &n_max, nullptr, nullptr, background);
-    const double lo = steps.front() * (steps.front() < 0 ? n_max : 1.0);
-    const double hi = steps.back() * (steps.back() > 0 ? n_max : 1.0);
+    // g > -1 keeps omega = g / (1 + g) finite (omegaSteps holds the labels there for n <= 1).
+    const double lo = std::max(steps.front() * (steps.front() < 0 ? n_max : 1.0), -0.95);
+    const double hi = std::max(steps.back() * (steps.back() > 0 ? n_max : 1.0), lo);
     r.omega_min = static_cast<float>(lo / (1 + lo));
     r.omega_max = static_cast<float>(hi / (1 + hi));
   }
@@ -760,7 +762,7 @@ BackgroundFlowResult estimateBackgroundFlow(
     for (int x = 0; x < roi.width; ++x) {
       const float l = both.kept.at<float>(y, x);
       if (!(l >= 0) || !search.mask.at<uchar>(y, x)) continue;
-      const double g = gOfLabel(steps, l) * norm1.at<float>(y + roi.y, x + roi.x);
+      const double g = std::max(gOfLabel(steps, l) * norm1.at<float>(y + roi.y, x + roi.x), -0.95);
       r.omega_sgm.at<float>(y + roi.y, x + roi.x) = static_cast<float>(g / (1 + g));
     }
   }

@@ -22,6 +22,9 @@
 // uniform in g -- the disparity d = delta * g is then uniform in pixels for every pixel -- with a
 // step of 1 px at the reference delta (the `reference_delta_percentile` of the background pixels'
 // delta), i.e. step_g = 1 / delta_ref; beyond `max_labels` the step grows to fit the range.
+// With LabelFrame::kPlanesThroughEpipole (the default when instance masks are given) the labels
+// are g / n(p) instead, so that a run of one label is a plane through the epipole (the road, the
+// facades) rather than a constant depth; the range and the spacing then use g / n and delta * n.
 // The backward search (image 2 -> image 1, F^T) uses the same policy on its own geometry.
 //
 // Degenerate motion. When F is not determined because a homography explains the background
@@ -131,8 +134,7 @@ struct BackgroundFlowOptions {
   LabelFrame label_frame = LabelFrame::kAuto;
   // kPlanesThroughEpipole: n(p) = max(v, wall_slope * |u|, min_offset) / its
   // reference_delta_percentile over the background, min_offset = min_offset_width * the image
-  // width (10 px at 621; the size of the region around the epipole where the labels stay
-  // plain vz-ratios).
+  // width (9.7 px at 621: around the epipole the labels stay plain vz-ratios).
   double wall_slope = 0.15;
   double min_offset_width = 1.0 / 64;
   float lr_tolerance_px = 1.5f;
