@@ -220,6 +220,19 @@ bool twoWayParam(std::string& value, const char* name, const char* yes, const ch
   return value == yes;
 }
 
+// A string parameter read with `parse` (which throws semantic_flow::Error on a bad value): a bad
+// value is reset to `fallback` with a warning, as twoWayParam does for two-valued ones.
+template <typename Parse>
+auto parsedParam(std::string& value, Parse parse, const char* fallback) {
+  try {
+    return parse(value);
+  } catch (const Error& e) {
+    ROS_WARN("semantic_flow: %s; using %s", e.what(), fallback);
+    value = fallback;
+    return parse(value);
+  }
+}
+
 double angleDeg(const Eigen::Vector3d& a, const Eigen::Vector3d& b) {
   return std::acos(std::clamp(a.normalized().dot(b.normalized()), -1.0, 1.0)) * 180.0 / M_PI;
 }
@@ -562,32 +575,15 @@ void FlowNodelet::configCb(SemanticFlowConfig& c, uint32_t) {
   o.background.sgm_foreground_margin_px = c.sgm_foreground_margin_px;
   o.background.sgm_border_margin_px = c.sgm_border_margin_px;
   o.background.extrapolation_samples = c.extrapolation_samples;
-  try {
-    o.background.extrapolation_model = parseExtrapolationModel(c.extrapolation_model);
-  } catch (const Error& e) {
-    ROS_WARN("semantic_flow: %s; using proportional", e.what());
-    c.extrapolation_model = "proportional";
-    o.background.extrapolation_model = ExtrapolationModel::kProportional;
-  }
+  o.background.extrapolation_model =
+      parsedParam(c.extrapolation_model, parseExtrapolationModel, "proportional");
   o.background.extrapolation_both_sides =
       twoWayParam(c.extrapolation_sides, "extrapolation_sides", "both", "towards");
   o.background.extrapolation_stop_at_foreground =
       twoWayParam(c.extrapolation_foreground, "extrapolation_foreground", "stop", "skip");
   o.sift_at_input_resolution = c.sift_at_input_resolution;
-  try {
-    o.background.label_frame = parseLabelFrame(c.background_labels);
-  } catch (const Error& e) {
-    ROS_WARN("semantic_flow: %s; using auto", e.what());
-    c.background_labels = "auto";
-    o.background.label_frame = BackgroundFlowOptions::LabelFrame::kAuto;
-  }
-  try {
-    o.background.geometry = parseBackgroundGeometry(c.background_geometry);
-  } catch (const Error& e) {
-    ROS_WARN("semantic_flow: %s; using best", e.what());
-    c.background_geometry = "best";
-    o.background.geometry = BackgroundFlowOptions::Geometry::kBestOnMatches;
-  }
+  o.background.label_frame = parsedParam(c.background_labels, parseLabelFrame, "auto");
+  o.background.geometry = parsedParam(c.background_geometry, parseBackgroundGeometry, "best");
   o.processing_scale = c.processing_scale;
   options_changed_ = true;
 }
