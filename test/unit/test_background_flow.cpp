@@ -34,10 +34,10 @@ struct Street {
   // cost scale (BackgroundFlowOptions::cost) is set.
   int dim = 16;
   std::vector<Eigen::Vector4d> freq;  // per channel (fx, fy, fz, phase)
-  // Points where this is true have weak features: `flat_contrast` times the usual ones (a
+  // Points where this is true have weak features: `weak_contrast` times the usual ones (a
   // nearly texture-less surface to the matcher; the image, and so SIFT, keeps its texture).
-  std::function<bool(const Eigen::Vector3d&)> flat;
-  double flat_contrast = 0.5;
+  std::function<bool(const Eigen::Vector3d&)> weak;
+  double weak_contrast = 0.5;
 
   explicit Street(const sf::RigidMotion& m) : motion(m) {
     K << 180, 0, 159.5, 0, 180, 59.5, 0, 0, 1;
@@ -109,7 +109,7 @@ struct Street {
       for (int x = 0; x < size.width; ++x) {
         const Eigen::Vector3d X = second ? hit2(x, y) : hit1(x, y);
         float* out = f.at(x, y);
-        const double contrast = flat && flat(X) ? flat_contrast : 1.0;
+        const double contrast = weak && weak(X) ? weak_contrast : 1.0;
         for (int c = 0; c < dim; ++c)
           out[c] =
               static_cast<float>(contrast * std::sin(freq[c].head<3>().dot(X) + freq[c](3)) / 2.0);
@@ -444,7 +444,7 @@ TEST(BackgroundFlow, PlaneNormalisedLabelsMatchMoreOfAWeaklyTexturedRoadAndFacad
     return X.z() > 8.0 && X.z() < 16.0 &&
            (std::abs(X.y() - 1.5) < 1e-6 || std::abs(X.x() - 6.0) < 1e-6);
   };
-  s.flat = weak;
+  s.weak = weak;
   cv::Mat band = cv::Mat::zeros(s.size, CV_8U);
   for (int y = 0; y < s.size.height; ++y)
     for (int x = 0; x < s.size.width; ++x)
@@ -478,8 +478,9 @@ TEST(BackgroundFlow, PlaneNormalisedLabelsMatchMoreOfAWeaklyTexturedRoadAndFacad
   EXPECT_GT(b.density, 50.0);
   EXPECT_LT(a.fl, 2.0);
   EXPECT_LT(b.fl, 2.0);
-  // Elsewhere both match nearly everything right (the far wall, at constant depth, is no plane
-  // through the epipole: a few more errors there with normalised labels, 0.6 against 0.07 %).
+  // Elsewhere both match nearly everything right (0.6 against 0.07 % wrong with normalised
+  // labels: they are first order in omega, and the far wall, at constant depth, is no plane
+  // through the epipole).
   EXPECT_LT(ra.fl, 2.0);
   EXPECT_LT(rb.fl, 2.0);
   EXPECT_GT(rb.density, 50.0);
