@@ -51,6 +51,9 @@ const SiftKeypoints& checkedCache(const SiftKeypoints* keys, const cv::Mat& imag
   return *keys;
 }
 
+// The lowest g the labels reach: g > -1 keeps omega = g / (1 + g) finite.
+constexpr double kMinG = -0.95;
+
 // Labels uniform in g = omega / (1 - omega) (see the header): `gs` are the inliers' g, `deltas`
 // a sample of the searched pixels' delta.
 std::vector<float> omegaSteps(std::vector<double> gs, std::vector<double> deltas,
@@ -69,7 +72,7 @@ std::vector<float> omegaSteps(std::vector<double> gs, std::vector<double> deltas
   const double delta_ref = std::max(percentile(deltas, o.reference_delta_percentile), 1.0);
   lo -= o.range_margin_px / delta_ref;
   hi += o.range_margin_px / delta_ref;
-  lo = std::max(lo, -0.95);  // g > -1 (omega finite)
+  lo = std::max(lo, kMinG);
   if (delta_ref_out) *delta_ref_out = delta_ref;
   const int n1 = static_cast<int>(std::floor((hi - lo) * delta_ref)) + 1;
   const int n = std::clamp(n1, 2, std::max(2, o.max_labels));
@@ -708,8 +711,8 @@ BackgroundFlowResult estimateBackgroundFlow(
   {
     double n_max = 1;
     cv::minMaxLoc(norm1, nullptr, &n_max, nullptr, nullptr, background);
-    // g > -1 keeps omega = g / (1 + g) finite (omegaSteps holds the labels there for n <= 1).
-    const double lo = std::max(steps.front() * (steps.front() < 0 ? n_max : 1.0), -0.95);
+    // kMinG as in omegaSteps, which holds the labels there only for n <= 1.
+    const double lo = std::max(steps.front() * (steps.front() < 0 ? n_max : 1.0), kMinG);
     const double hi = std::max(steps.back() * (steps.back() > 0 ? n_max : 1.0), lo);
     r.omega_min = static_cast<float>(lo / (1 + lo));
     r.omega_max = static_cast<float>(hi / (1 + hi));
@@ -762,7 +765,7 @@ BackgroundFlowResult estimateBackgroundFlow(
     for (int x = 0; x < roi.width; ++x) {
       const float l = both.kept.at<float>(y, x);
       if (!(l >= 0) || !search.mask.at<uchar>(y, x)) continue;
-      const double g = std::max(gOfLabel(steps, l) * norm1.at<float>(y + roi.y, x + roi.x), -0.95);
+      const double g = std::max(gOfLabel(steps, l) * norm1.at<float>(y + roi.y, x + roi.x), kMinG);
       r.omega_sgm.at<float>(y + roi.y, x + roi.x) = static_cast<float>(g / (1 + g));
     }
   }
