@@ -118,12 +118,17 @@ class NodeHarness {
     if (!ok) return std::nullopt;
     return *last_objects_;
   }
-  // The node's latest diagnostics values once `done` holds for them, or nothing.
+  // The node's latest diagnostics values once `done` holds for them, or nothing. With
+  // `arrived_after`, only a message that arrived after that moment counts: an older one may
+  // have been sent while the frames that `done` is about were still on their way (that made
+  // the burst check below pass on a half-counted burst on a loaded machine).
   std::optional<std::map<std::string, std::string>> waitDiagnostics(
-      const std::function<bool(const std::map<std::string, std::string>&)>& done, double seconds) {
+      const std::function<bool(const std::map<std::string, std::string>&)>& done, double seconds,
+      const ros::WallTime& arrived_after = ros::WallTime()) {
     std::unique_lock<std::mutex> lock(mutex_);
-    const bool ok = cv_.wait_for(lock, std::chrono::duration<double>(seconds),
-                                 [&] { return !diagnostics_.empty() && done(diagnostics_); });
+    const bool ok = cv_.wait_for(lock, std::chrono::duration<double>(seconds), [&] {
+      return !diagnostics_.empty() && diagnostics_arrival_ > arrived_after && done(diagnostics_);
+    });
     if (!ok) return std::nullopt;
     return diagnostics_;
   }
@@ -223,6 +228,7 @@ class NodeHarness {
       diagnostics_.clear();
       for (const auto& kv : status.values) diagnostics_[kv.key] = kv.value;
       diagnostics_["summary"] = status.message;
+      diagnostics_arrival_ = ros::WallTime::now();
     }
     cv_.notify_all();
   }
@@ -238,6 +244,7 @@ class NodeHarness {
   std::map<double, sensor_msgs::PointCloud2> points_;
   std::map<double, geometry_msgs::TransformStamped> egos_;
   std::map<std::string, std::string> diagnostics_;
+  ros::WallTime diagnostics_arrival_;  // when diagnostics_ came
   std::mutex mutex_;
   std::condition_variable cv_;
   std::optional<sensor_msgs::Image> last_flow_;
@@ -544,9 +551,10 @@ TEST_F(Fixture, SizeChangeResetsAndFramesArrivingWhileBusyAreDroppedAndCounted) 
   const auto received = [&](const auto& d) { return counter(d, "frames received"); };
   const auto dropped = [&](const auto& d) { return counter(d, "frames dropped (busy)"); };
   const auto processed = [&](const auto& d) { return counter(d, "frames processed"); };
-  // The small pair's count is in /diagnostics (1 Hz) once a newer message came.
-  ros::WallDuration(1.5).sleep();
-  const auto before = harness->waitDiagnostics([](const auto&) { return true; }, kWait);
+  // The small pair's count is in /diagnostics (1 Hz) once a message sent after its flow came
+  // (the node counts a pair just after publishing it, hence the 0.2 s).
+  const ros::WallTime small_done = ros::WallTime::now() + ros::WallDuration(0.2);
+  const auto before = harness->waitDiagnostics([](const auto&) { return true; }, kWait, small_done);
   ASSERT_TRUE(before) << "no diagnostics";
   for (int i = 0; i < 6; ++i) {
     const sf::SyntheticFrame f = drive->frame(i % 2 == 0 ? 4 : 5);
@@ -554,14 +562,17 @@ TEST_F(Fixture, SizeChangeResetsAndFramesArrivingWhileBusyAreDroppedAndCounted) 
     ros::WallDuration(0.02).sleep();
   }
   ros::WallDuration(0.5).sleep();  // every frame of the burst has reached the node
+  const ros::WallTime burst_end = ros::WallTime::now();
   // Idle again: every frame the node took has been processed. The burst's first frame has no
-  // pair (the size changed back), so the pairs are the frames taken minus one.
+  // pair (the size changed back), so the pairs are the frames taken minus one. Only diagnostics
+  // sent after the burst count: one from its middle can show the first frame taken and nothing
+  // dropped yet, which passes the idle test while the node is busy with the second.
   const auto idle = harness->waitDiagnostics(
       [&](const auto& d) {
         const long taken = (received(d) - received(*before)) - (dropped(d) - dropped(*before));
         return taken >= 1 && processed(d) - processed(*before) >= taken - 1;
       },
-      kWait);
+      kWait, burst_end);
   ASSERT_TRUE(idle) << "the node did not finish the burst";
   EXPECT_GE(dropped(*idle) - dropped(*before), 1)
       << "frames that arrived while the node was busy were not counted as dropped";
