@@ -509,31 +509,34 @@ SlantedPlaneResult fitSlantedPlanes(const cv::Mat& image, const cv::Mat& omega,
 }
 
 FlowField slantedPlaneFlow(const cv::Mat& image1, const EpipolarSearch& search, const cv::Mat& kept,
-                           double depth_sign, const SlantedPlaneOptions& options) {
+                           double depth_sign, const SlantedPlaneOptions& options,
+                           const cv::Mat& delta_roi) {
   const cv::Rect& roi = search.roi;
   if (search.scale.empty() || kept.size() != roi.size() || kept.type() != CV_32F ||
-      (roi & cv::Rect(0, 0, image1.cols, image1.rows)) != roi) {
+      (roi & cv::Rect(0, 0, image1.cols, image1.rows)) != roi ||
+      (!delta_roi.empty() && (delta_roi.size() != roi.size() || delta_roi.type() != CV_32F))) {
     throw Error(
         "slantedPlaneFlow: needs a delta-scaled search inside the image and roi-sized labels");
   }
+  const cv::Mat& delta = delta_roi.empty() ? search.scale : delta_roi;
   cv::Mat omega(roi.size(), CV_32F, cv::Scalar(std::nanf("")));
   for (int y = 0; y < roi.height; ++y) {
     for (int x = 0; x < roi.width; ++x) {
       const float l = kept.at<float>(y, x);
       if (!(l >= 0) || !search.mask.at<uchar>(y, x)) continue;
-      const double w = omegaFromDisparity(search.scale.at<float>(y, x), search.disparity(x, y, l));
+      const double w = omegaFromDisparity(delta.at<float>(y, x), search.disparity(x, y, l));
       if (std::isfinite(w)) omega.at<float>(y, x) = static_cast<float>(w);
     }
   }
-  const SlantedPlaneResult planes = fitSlantedPlanes(image1(roi), omega, cv::Mat(), search.scale,
-                                                     search.mask, depth_sign, options);
+  const SlantedPlaneResult planes =
+      fitSlantedPlanes(image1(roi), omega, cv::Mat(), delta, search.mask, depth_sign, options);
   FlowField out(cv::Mat(image1.size(), CV_32FC2, cv::Scalar(0, 0)),
                 cv::Mat::zeros(image1.size(), CV_8U));
   for (int y = 0; y < roi.height; ++y) {
     for (int x = 0; x < roi.width; ++x) {
       const float w = planes.omega.at<float>(y, x);
       if (!search.mask.at<uchar>(y, x) || !std::isfinite(w) || w >= 1.f) continue;
-      const float d = static_cast<float>(disparityFromOmega(search.scale.at<float>(y, x), w));
+      const float d = static_cast<float>(disparityFromOmega(delta.at<float>(y, x), w));
       const cv::Vec2f q = search.origin.at<cv::Vec2f>(y, x),
                       dir = search.direction.at<cv::Vec2f>(y, x);
       out.flow.at<cv::Vec2f>(y + roi.y, x + roi.x) =

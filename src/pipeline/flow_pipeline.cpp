@@ -421,7 +421,7 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
       const ObjectFlowResult& r = results[i];
       if (options_.object_planes && !r.kept_labels.empty() && r.lr_kept >= kMinPlanePixels) {
         object_planes[i] = slantedPlaneFlow(a.image, r.search, r.kept_labels, r.depth_sign,
-                                            options_.background.planes);
+                                            options_.background.planes, r.delta);
       }
     }
     out.seconds.objects = since(t);

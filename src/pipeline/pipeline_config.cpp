@@ -145,6 +145,10 @@ void addPipelineArguments(CliArgs& args) {
               "objects' dense flow: the slanted planes over their SGM vz-ratios, or the EpicFlow "
               "fill of their holes (the paper)",
               false, d.object_planes ? "planes" : "epic")
+      .option("object-labels", "walls|delta",
+              "objects' SGM labels: a run of one label is a vertical plane through the object's "
+              "epipole (a car's side; not for objects straddling it), or a constant depth",
+              false, d.object.wall_labels ? "walls" : "delta")
       .option("disparity-margin", "PX",
               "objects' disparity range: the inlier matches' quantiles widened by this many "
               "processing-image pixels on each side",
@@ -221,6 +225,7 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
       twoWayChoice(args, "extrapolation-foreground", "stop", "skip");
   o.object_scales = parseScales(args.get("object-scales"));
   o.object_planes = twoWayChoice(args, "object-fill", "planes", "epic");
+  o.object.wall_labels = twoWayChoice(args, "object-labels", "walls", "delta");
   o.object.disparity_margin_px = static_cast<float>(args.getDouble("disparity-margin"));
   o.object.disparity_percentile = args.getDouble("disparity-percentile");
   if (!(o.object.disparity_margin_px >= 0) || !(o.object.disparity_percentile >= 0) ||

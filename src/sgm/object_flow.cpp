@@ -102,6 +102,43 @@ std::vector<float> labelSteps(const std::vector<float>& values, const EpipolarSe
   return steps;
 }
 
+// ObjectFlowOptions::wall_labels: max(|u|, min_offset) over the search's roi, (u, v) the
+// de-rotated pixel's offset from the epipole of `field`.
+cv::Mat wallNormalisation(const EpipolarLineField& field, const cv::Rect& roi, double min_offset) {
+  cv::Mat n(roi.size(), CV_32F);
+  const Eigen::Vector2d e = field.epipole();
+  for (int y = 0; y < roi.height; ++y)
+    for (int x = 0; x < roi.width; ++x) {
+      const Eigen::Vector2d d = field.rotated(Eigen::Vector2d(x + roi.x, y + roi.y)) - e;
+      n.at<float>(y, x) = static_cast<float>(std::max(std::abs(d.x()), min_offset));
+    }
+  return n;
+}
+
+// Whether the object's pixels lie on both sides of the vertical through the epipole (de-rotated
+// coordinates): then the camera looks at its back or front, and its sides, if any, are seen
+// edge-on (ObjectFlowOptions::wall_labels).
+bool straddlesEpipole(const EpipolarLineField& field, const cv::Mat& mask, const cv::Rect& roi) {
+  const double ex = field.epipole().x();
+  bool left = false, right = false;
+  for (int y = roi.y; y < roi.br().y && !(left && right); ++y) {
+    for (int x = roi.x; x < roi.br().x; ++x) {
+      if (!mask.at<uchar>(y, x)) continue;
+      const double u = field.rotated(Eigen::Vector2d(x, y)).x() - ex;
+      left |= u < 0;
+      right |= u > 0;
+    }
+  }
+  return left && right;
+}
+
+// The value of roi-sized `m` at image pixel p (nearest, clamped to the roi).
+float atRoi(const cv::Mat& m, const cv::Rect& roi, const Eigen::Vector2d& p) {
+  const int x = std::clamp(static_cast<int>(std::lround(p.x())) - roi.x, 0, roi.width - 1);
+  const int y = std::clamp(static_cast<int>(std::lround(p.y())) - roi.y, 0, roi.height - 1);
+  return m.at<float>(y, x);
+}
+
 }  // namespace
 
 const char* toString(ObjectFlowStatus s) {
@@ -229,15 +266,25 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
     }
   };
   const bool scaled = o.scaled_labels && !field.epipoleAtInfinity();
+  const bool walls = scaled && o.wall_labels && !straddlesEpipole(field, mask, roi);
+  const double min_offset = std::max(1.0, o.wall_min_offset_width * size.width);
   EpipolarSearch search = makeEpipolarSearch(field, roi, mask(roi), {0.f}, scaled);
-  float median_g = 0;  // the inliers' median label value: its sign says expansion / contraction
+  cv::Mat norm1;  // walls: g = label value * norm1, search.scale = delta * norm1
+  if (walls) {
+    norm1 = wallNormalisation(field, roi, min_offset);
+    r.delta = search.scale.clone();
+    search.scale = search.scale.mul(norm1);
+  }
+  float median_g = 0;  // the inliers' median g: its sign says expansion / contraction
   {
-    std::vector<float> d_fwd;
+    std::vector<float> d_fwd, g_fwd;
     inlier_pairs([&](const Eigen::Vector2d& a, const Eigen::Vector2d& b) {
-      d_fwd.push_back(static_cast<float>(field.disparity(a, b) / (scaled ? field.delta(a) : 1.0)));
+      const double g = field.disparity(a, b) / (scaled ? field.delta(a) : 1.0);
+      g_fwd.push_back(static_cast<float>(g));
+      d_fwd.push_back(static_cast<float>(walls ? g / atRoi(norm1, roi, a) : g));
     });
     search.steps = labelSteps(d_fwd, search, o, &r.disparity_min, &r.disparity_max);
-    median_g = percentile(d_fwd, 0.5);
+    median_g = percentile(g_fwd, 0.5);
   }
   // Backward: image 2 -> image 1 over where the object landed, with the reverse geometry.
   auto make_backward = [&](const cv::Mat& mask2) {
@@ -245,10 +292,16 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
     const bool back_scaled = o.scaled_labels && !back.epipoleAtInfinity();
     const cv::Rect roi2 = cv::boundingRect(mask2);
     EpipolarSearch s2 = makeEpipolarSearch(back, roi2, mask2(roi2), {0.f}, back_scaled);
+    cv::Mat norm2;
+    if (back_scaled && walls) {
+      norm2 = wallNormalisation(back, roi2, min_offset);
+      s2.scale = s2.scale.mul(norm2);
+    }
     std::vector<float> d_bwd;
     inlier_pairs([&](const Eigen::Vector2d& a, const Eigen::Vector2d& b) {
-      d_bwd.push_back(
-          static_cast<float>(back.disparity(b, a) / (back_scaled ? back.delta(b) : 1.0)));
+      double v = back.disparity(b, a) / (back_scaled ? back.delta(b) : 1.0);
+      if (!norm2.empty()) v /= atRoi(norm2, roi2, b);
+      d_bwd.push_back(static_cast<float>(v));
     });
     float blo = 0, bhi = 0;
     s2.steps = labelSteps(d_bwd, s2, o, &blo, &bhi);
@@ -286,9 +339,9 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
   text << "ok: " << (r.background_F ? "background " : "") << (r.essential_F ? "essential " : "")
        << (r.held_out_background ? "(held-out matches) " : "") << "F from " << r.fit.num_inliers
        << "/" << r.fit.num_matches << " matches, rms " << r.fit.inlier_rms_px << " px; "
-       << search.steps.size() << (scaled ? " delta-scaled" : "") << " labels [" << r.disparity_min
-       << ", " << r.disparity_max << "] px; kept " << r.lr_kept << "/" << r.sgm_valid
-       << " after LR";
+       << search.steps.size() << (walls ? " wall-normalised" : (scaled ? " delta-scaled" : ""))
+       << " labels [" << r.disparity_min << ", " << r.disparity_max << "] px; kept " << r.lr_kept
+       << "/" << r.sgm_valid << " after LR";
   r.status_text = text.str();
   return finish();
 }

@@ -1,6 +1,7 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <optional>
 #include <random>
 
 #include "semantic_flow/error.h"
@@ -321,4 +322,151 @@ TEST(ObjectFlow, HeldOutMatchesPreferTheTrueHypothesis) {
   rigidMatches(sf::RigidMotion(Eigen::Matrix3d::Identity(), Eigen::Vector3d(0.8, 0.0, 0.3)),
                fo.min_matches + 4, 0.0, 3, &e, &f);
   EXPECT_TRUE(sf::heldOutPrefersBackground(background_F, e, f, fo));
+}
+
+namespace {
+
+// The left side of a van parked along the street, the plane X = -1.5 m between 4 and 14 m ahead
+// and from 0.6 m above to 1.4 m below the camera, seen before and after the camera moved 1 m
+// forward (the background's motion). Features as in PlaneScene, of the surface point (Y, Z);
+// between Z = 7 and 11 m their contrast is `weak` (a panel without texture).
+struct VanSide {
+  cv::Size size{192, 112};
+  Eigen::Matrix3d K;
+  sf::RigidMotion motion{Eigen::Matrix3d::Identity(), Eigen::Vector3d(0, 0, -1)};
+  double x0 = -1.5, y_top = -0.6, y_bottom = 1.4, z_near = 4, z_far = 14;
+  double weak_near = 7, weak_far = 11, weak = 0.05;
+  int dim = 48;
+  std::vector<Eigen::Vector3d> freq;
+
+  VanSide() {
+    K << 150, 0, 95.5, 0, 150, 55.5, 0, 0, 1;
+    std::mt19937 rng(12);
+    std::uniform_real_distribution<double> f(-20.0, 20.0), ph(0, 6.28);
+    for (int c = 0; c < dim; ++c) freq.emplace_back(f(rng), f(rng), ph(rng));
+  }
+  // The side's point (camera-1 coordinates) on the ray from `o` along `v`, if it hits the side.
+  std::optional<Eigen::Vector3d> hit(const Eigen::Vector3d& o, const Eigen::Vector3d& v) const {
+    if (!(v.x() < 0)) return std::nullopt;
+    const Eigen::Vector3d P = o + (x0 - o.x()) / v.x() * v;
+    if (P.y() < y_top || P.y() > y_bottom || P.z() < z_near || P.z() > z_far) return std::nullopt;
+    return P;
+  }
+  std::optional<Eigen::Vector3d> hit1(int x, int y) const {
+    return hit(Eigen::Vector3d::Zero(), K.inverse() * Eigen::Vector3d(x, y, 1));
+  }
+  sf::FeatureMap features(bool second) const {
+    sf::FeatureMap f(size.width, size.height, dim);
+    const sf::RigidMotion back = motion.inverse();
+    for (int y = 0; y < size.height; ++y) {
+      for (int x = 0; x < size.width; ++x) {
+        const Eigen::Vector3d r = K.inverse() * Eigen::Vector3d(x, y, 1);
+        const auto P = second ? hit(back.t, back.R * r) : hit(Eigen::Vector3d::Zero(), r);
+        // Off the side: a texture of the pixel (the street behind, which moves otherwise).
+        const double a = P ? P->y() : 0.37 * x, b = P ? P->z() : 0.23 * y + (second ? 5 : 0);
+        const double contrast = P && P->z() > weak_near && P->z() < weak_far ? weak : 1.0;
+        for (int c = 0; c < dim; ++c)
+          f.at(x, y)[c] = static_cast<float>(
+              contrast * std::sin(freq[c].x() * a + freq[c].y() * b + freq[c].z()));
+      }
+    }
+    return f;
+  }
+  cv::Vec2f trueFlow(const Eigen::Vector3d& P, int x, int y) const {
+    const Eigen::Vector3d p = K * motion.apply(P);
+    return cv::Vec2f(static_cast<float>(p.x() / p.z() - x), static_cast<float>(p.y() / p.z() - y));
+  }
+  cv::Mat mask() const {
+    cv::Mat m = cv::Mat::zeros(size, CV_8U);
+    for (int y = 0; y < size.height; ++y)
+      for (int x = 0; x < size.width; ++x)
+        if (hit1(x, y)) m.at<uchar>(y, x) = 255;
+    return m;
+  }
+  // Confident matches on the textured parts: the true flow on every third pixel, 10 % gross
+  // outliers.
+  sf::FlowField matches() const {
+    sf::FlowField c(cv::Mat(size, CV_32FC2, cv::Scalar(0, 0)), cv::Mat::zeros(size, CV_8U));
+    std::mt19937 rng(6);
+    std::uniform_real_distribution<double> u(0, 1), off(-15, 15);
+    for (int y = 0; y < size.height; y += 3) {
+      for (int x = 0; x < size.width; x += 3) {
+        const auto P = hit1(x, y);
+        if (!P || (P->z() > weak_near && P->z() < weak_far)) continue;
+        cv::Vec2f f = trueFlow(*P, x, y);
+        if (u(rng) < 0.1)
+          f += cv::Vec2f(static_cast<float>(off(rng)), static_cast<float>(off(rng)));
+        c.flow.at<cv::Vec2f>(y, x) = f;
+        c.valid.at<uchar>(y, x) = 255;
+      }
+    }
+    return c;
+  }
+  // Over the weak panel's pixels: the share (%) with a flow within 1 px of the truth, and the
+  // share (%) of the ones with a flow that are off by more than 3 px.
+  void scorePanel(const sf::FlowField& out, double* right, double* wrong) const {
+    int n = 0, good = 0, valid = 0, bad = 0;
+    for (int y = 0; y < size.height; ++y) {
+      for (int x = 0; x < size.width; ++x) {
+        const auto P = hit1(x, y);
+        if (!P || !(P->z() > weak_near && P->z() < weak_far)) continue;
+        ++n;
+        if (!out.valid.at<uchar>(y, x)) continue;
+        ++valid;
+        const double e = cv::norm(out.flow.at<cv::Vec2f>(y, x) - trueFlow(*P, x, y));
+        good += e <= 1.0;
+        bad += e > 3.0;
+      }
+    }
+    *right = n ? 100.0 * good / n : 0;
+    *wrong = valid ? 100.0 * bad / valid : 0;
+  }
+};
+
+}  // namespace
+
+// The side of a parked van is a plane that contains the translation: its disparity grows from
+// 1 px at its far end to 19 px at its near end, and so does g = omega / (1 - omega), but the
+// wall-normalised label is one value all along it. Across a panel without texture SGM's
+// smoothness then carries the right label in from both ends, where delta-scaled labels carry
+// two different ones.
+TEST(ObjectFlow, WallNormalisedLabelsCarryTheSideOfAParkedVanAcrossATexturelessPanel) {
+  ASSERT_FALSE(sf::ObjectFlowOptions().wall_labels);  // the default: delta-scaled labels
+  const VanSide s;
+  const sf::FeatureMap f1 = s.features(false), f2 = s.features(true);
+  const sf::FlowField m = s.matches();
+  sf::ObjectFlowInputs in;
+  in.background_F = sf::fundamentalFromMotion(s.K, s.motion);
+  in.intrinsics_known = true;
+  sf::ObjectFlowOptions wall_options;
+  wall_options.wall_labels = true;
+  const sf::ObjectFlowResult walls =
+      sf::estimateObjectFlow(f1, f2, s.mask(), m, s.K, 3, wall_options, in);
+  const sf::ObjectFlowResult scaled = sf::estimateObjectFlow(f1, f2, s.mask(), m, s.K, 3, {}, in);
+  ASSERT_EQ(walls.status, sf::ObjectFlowStatus::kOk) << walls.status_text;
+  ASSERT_EQ(scaled.status, sf::ObjectFlowStatus::kOk) << scaled.status_text;
+  EXPECT_TRUE(walls.background_F) << walls.status_text;
+  EXPECT_NE(walls.status_text.find("wall-normalised"), std::string::npos) << walls.status_text;
+  double right_w = 0, wrong_w = 0, right_s = 0, wrong_s = 0;
+  s.scorePanel(walls.flow, &right_w, &wrong_w);
+  s.scorePanel(scaled.flow, &right_s, &wrong_s);
+  // Measured: 100 % right and none wrong, against 53.7 % right (the rest left to the
+  // interpolation by the left-right check).
+  EXPECT_GT(right_w, 90.0) << walls.status_text;
+  EXPECT_LT(wrong_w, 1.0) << walls.status_text;
+  EXPECT_LT(right_s, 75.0) << scaled.status_text;
+  EXPECT_GT(right_w, right_s + 20.0);
+}
+
+// A car ahead on both sides of the vertical through its epipole shows its back: with
+// wall_labels it keeps the delta-scaled labels (and the accuracy of OncomingCarExpansion).
+TEST(ObjectFlow, AnObjectAcrossItsEpipoleKeepsDeltaScaledLabels) {
+  const PlaneScene s(sf::RigidMotion(sf::rotationY(0.02), Eigen::Vector3d(0.1, 0.0, -1.5)));
+  sf::ObjectFlowOptions wall_options;
+  wall_options.wall_labels = true;
+  const sf::ObjectFlowResult r = sf::estimateObjectFlow(
+      s.features(false), s.features(true), s.mask(), s.matches(3, 0.2), s.K, 7, wall_options);
+  ASSERT_EQ(r.status, sf::ObjectFlowStatus::kOk) << r.status_text;
+  EXPECT_NE(r.status_text.find("delta-scaled"), std::string::npos) << r.status_text;
+  EXPECT_TRUE(r.delta.empty());
 }
