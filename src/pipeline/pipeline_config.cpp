@@ -145,10 +145,11 @@ void addPipelineArguments(CliArgs& args) {
               "objects' dense flow: the slanted planes over their SGM vz-ratios, or the EpicFlow "
               "fill of their holes (the paper)",
               false, d.object_planes ? "planes" : "epic")
-      .option("object-labels", "walls|delta",
-              "objects' SGM labels: a run of one label is a vertical plane through the object's "
-              "epipole (a car's side; not for objects straddling it), or a constant depth",
-              false, d.object.wall_labels ? "walls" : "delta")
+      .option("object-labels", "delta|walls|both",
+              "objects' SGM labels: a run of one label is a constant depth (delta), a vertical "
+              "plane through the object's epipole (walls: a car's side; not for objects across "
+              "it), or both label sets for SGM to choose from",
+              false, toString(d.object.label_frame))
       .option("disparity-margin", "PX",
               "objects' disparity range: the inlier matches' quantiles widened by this many "
               "processing-image pixels on each side",
@@ -225,7 +226,7 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
       twoWayChoice(args, "extrapolation-foreground", "stop", "skip");
   o.object_scales = parseScales(args.get("object-scales"));
   o.object_planes = twoWayChoice(args, "object-fill", "planes", "epic");
-  o.object.wall_labels = twoWayChoice(args, "object-labels", "walls", "delta");
+  o.object.label_frame = parseObjectLabelFrame(args.get("object-labels"));
   o.object.disparity_margin_px = static_cast<float>(args.getDouble("disparity-margin"));
   o.object.disparity_percentile = args.getDouble("disparity-percentile");
   if (!(o.object.disparity_margin_px >= 0) || !(o.object.disparity_percentile >= 0) ||

@@ -568,7 +568,7 @@ void FlowNodelet::configCb(SemanticFlowConfig& c, uint32_t) {
   o.object.cost.cost_per_score = static_cast<float>(c.cost_units_per_score);
   o.background.cost.cost_per_score = static_cast<float>(c.cost_units_per_score);
   o.object_planes = twoWayParam(c.object_fill, "object_fill", "planes", "epic");
-  o.object.wall_labels = twoWayParam(c.object_labels, "object_labels", "walls", "delta");
+  o.object.label_frame = parsedParam(c.object_labels, parseObjectLabelFrame, "both");
   o.object.fundamental.inlier_threshold_px = c.ransac_threshold_px;
   o.background.fundamental.inlier_threshold_px = c.ransac_threshold_px;
   o.mask_erosion_px = c.mask_erosion_px;

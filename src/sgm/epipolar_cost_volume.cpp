@@ -125,9 +125,11 @@ void labelPositions(const EpipolarSearch& search, int x, int y, cv::Point2f* pos
   const cv::Vec2f q = search.origin.at<cv::Vec2f>(y, x), dir = search.direction.at<cv::Vec2f>(y, x);
   const float s = search.scale.empty() ? 1.f : search.scale.at<float>(y, x);
   const int n = search.labels();
+  const int second = search.twoFamilies() ? search.second_from : n;
+  const float s2 = second < n ? search.second_scale.at<float>(y, x) : s;
   const float* steps = search.steps.data();
   for (int k = 0; k < n; ++k) {
-    const float d = s * steps[k];
+    const float d = (k < second ? s : s2) * steps[k];
     pos[k] = cv::Point2f(q[0] + d * dir[0], q[1] + d * dir[1]);
   }
 }
@@ -136,7 +138,17 @@ void labelPositions(const EpipolarSearch& search, int x, int y, cv::Point2f* pos
 // a straight segment between its smallest and its largest step, so the box of those ends over
 // all pixels (plus the bilinear neighbours) covers every label.
 cv::Rect reachableRegion(const EpipolarSearch& search, int w, int h) {
-  const auto [smin, smax] = std::minmax_element(search.steps.begin(), search.steps.end());
+  // Each family's extreme steps with its own scale.
+  const int n = search.labels(), second = search.twoFamilies() ? search.second_from : n;
+  const auto [smin, smax] =
+      std::minmax_element(search.steps.begin(), search.steps.begin() + second);
+  const std::pair<float, float> first_range{*smin, *smax};
+  std::pair<float, float> second_range = first_range;
+  if (second < n) {
+    const auto [tmin, tmax] =
+        std::minmax_element(search.steps.begin() + second, search.steps.end());
+    second_range = {*tmin, *tmax};
+  }
   float xmin = std::numeric_limits<float>::max(), ymin = xmin;
   float xmax = std::numeric_limits<float>::lowest(), ymax = xmax;
   for (int y = 0; y < search.roi.height; ++y) {
@@ -146,8 +158,10 @@ cv::Rect reachableRegion(const EpipolarSearch& search, int w, int h) {
       const cv::Vec2f q = search.origin.at<cv::Vec2f>(y, x),
                       dir = search.direction.at<cv::Vec2f>(y, x);
       const float scale = search.scale.empty() ? 1.f : search.scale.at<float>(y, x);
-      for (const float step : {*smin, *smax}) {
-        const float px = q[0] + scale * step * dir[0], py = q[1] + scale * step * dir[1];
+      const float scale2 = second < n ? search.second_scale.at<float>(y, x) : scale;
+      for (const float d : {scale * first_range.first, scale * first_range.second,
+                            scale2 * second_range.first, scale2 * second_range.second}) {
+        const float px = q[0] + d * dir[0], py = q[1] + d * dir[1];
         xmin = std::min(xmin, px);
         xmax = std::max(xmax, px);
         ymin = std::min(ymin, py);
@@ -397,13 +411,17 @@ void scoreInt8(const FeatureMap& fa, const FeatureMap& fb, const EpipolarSearch&
 }  // namespace
 
 float EpipolarSearch::disparity(int x, int y, float label) const {
-  const int n = labels();
-  const float l = std::clamp(label, 0.f, static_cast<float>(n - 1));
-  const int k = std::min(static_cast<int>(l), n - 2 < 0 ? 0 : n - 2);
+  // The label's family [lo, hi]: a sub-pixel label never interpolates across families.
+  int lo = 0, hi = labels() - 1;
+  if (twoFamilies()) {
+    const bool second = label >= static_cast<float>(second_from) - 0.5f;
+    (second ? lo : hi) = second ? second_from : second_from - 1;
+  }
+  const float l = std::clamp(label, static_cast<float>(lo), static_cast<float>(hi));
+  const int k = std::min(static_cast<int>(l), hi - 1 < lo ? lo : hi - 1);
   const float a = l - k;
-  const float step = n == 1 ? steps[0] : (1 - a) * steps[k] + a * steps[k + 1];
-  const float s = scale.empty() ? 1.f : scale.at<float>(y, x);
-  return s * step;
+  const float step = hi == lo ? steps[lo] : (1 - a) * steps[k] + a * steps[k + 1];
+  return scaleOf(x, y, k) * step;
 }
 
 cv::Point2f EpipolarSearch::position(int x, int y, float label) const {

@@ -75,14 +75,15 @@ EpipolarFit scoreBackgroundF(const Eigen::Matrix3d& F, const std::vector<cv::Poi
 // percentiles of ObjectFlowOptions widened by the margin (in pixels at the object's median
 // delta_p); spacing 1 px at the object's pixel farthest from the epipole. lo/hi come back in
 // pixels (at the median delta_p) for the status text.
-std::vector<float> labelSteps(const std::vector<float>& values, const EpipolarSearch& search,
-                              const ObjectFlowOptions& o, float* lo_px, float* hi_px) {
+std::vector<float> labelSteps(const std::vector<float>& values, const cv::Mat& scale,
+                              const cv::Mat& mask, const ObjectFlowOptions& o, float* lo_px,
+                              float* hi_px) {
   float unit_max = 1.f, unit_median = 1.f;  // pixels per label value
-  if (!search.scale.empty()) {
+  if (!scale.empty()) {
     std::vector<float> deltas;
-    for (int y = 0; y < search.mask.rows; ++y) {
-      for (int x = 0; x < search.mask.cols; ++x) {
-        if (search.mask.at<uchar>(y, x)) deltas.push_back(search.scale.at<float>(y, x));
+    for (int y = 0; y < mask.rows; ++y) {
+      for (int x = 0; x < mask.cols; ++x) {
+        if (mask.at<uchar>(y, x)) deltas.push_back(scale.at<float>(y, x));
       }
     }
     if (!deltas.empty()) {
@@ -102,8 +103,8 @@ std::vector<float> labelSteps(const std::vector<float>& values, const EpipolarSe
   return steps;
 }
 
-// ObjectFlowOptions::wall_labels: max(|u|, min_offset) over the search's roi, (u, v) the
-// de-rotated pixel's offset from the epipole of `field`.
+// ObjectFlowOptions::label_frame kWalls / kBoth: max(|u|, min_offset) over the search's roi, (u, v)
+// the de-rotated pixel's offset from the epipole of `field`.
 cv::Mat wallNormalisation(const EpipolarLineField& field, const cv::Rect& roi, double min_offset) {
   cv::Mat n(roi.size(), CV_32F);
   const Eigen::Vector2d e = field.epipole();
@@ -117,7 +118,7 @@ cv::Mat wallNormalisation(const EpipolarLineField& field, const cv::Rect& roi, d
 
 // Whether the object's pixels lie on both sides of the vertical through the epipole (de-rotated
 // coordinates): then the camera looks at its back or front, and its sides, if any, are seen
-// edge-on (ObjectFlowOptions::wall_labels).
+// edge-on (ObjectFlowOptions::label_frame).
 bool straddlesEpipole(const EpipolarLineField& field, const cv::Mat& mask, const cv::Rect& roi) {
   const double ex = field.epipole().x();
   bool left = false, right = false;
@@ -139,7 +140,53 @@ float atRoi(const cv::Mat& m, const cv::Rect& roi, const Eigen::Vector2d& p) {
   return m.at<float>(y, x);
 }
 
+// The labels of `s` (its scale: delta, or empty for plain disparities) from the inlier matches'
+// values g at their image-1 positions `at`: as they are (`norm` empty), wall-normalised (g / norm,
+// s.scale becomes delta * norm), or both as two label families (kBoth). lo/hi: the first
+// family's range for the status text.
+void setLabels(EpipolarSearch& s, const std::vector<float>& g,
+               const std::vector<Eigen::Vector2d>& at, const cv::Mat& norm, bool both,
+               const ObjectFlowOptions& o, float* lo, float* hi) {
+  if (norm.empty()) {
+    s.steps = labelSteps(g, s.scale, s.mask, o, lo, hi);
+    return;
+  }
+  std::vector<float> h(g.size());
+  for (size_t i = 0; i < g.size(); ++i) h[i] = g[i] / atRoi(norm, s.roi, at[i]);
+  const cv::Mat wall_scale = s.scale.mul(norm);
+  if (!both) {
+    s.scale = wall_scale;
+    s.steps = labelSteps(h, s.scale, s.mask, o, lo, hi);
+    return;
+  }
+  s.steps = labelSteps(g, s.scale, s.mask, o, lo, hi);
+  float lo2 = 0, hi2 = 0;
+  const std::vector<float> walls = labelSteps(h, wall_scale, s.mask, o, &lo2, &hi2);
+  s.second_from = static_cast<int>(s.steps.size());
+  s.steps.insert(s.steps.end(), walls.begin(), walls.end());
+  s.second_scale = wall_scale;
+}
+
 }  // namespace
+
+const char* toString(ObjectLabelFrame f) {
+  switch (f) {
+    case ObjectLabelFrame::kDelta:
+      return "delta";
+    case ObjectLabelFrame::kWalls:
+      return "walls";
+    case ObjectLabelFrame::kBoth:
+      return "both";
+  }
+  return "?";
+}
+
+ObjectLabelFrame parseObjectLabelFrame(const std::string& s) {
+  if (s == "delta") return ObjectLabelFrame::kDelta;
+  if (s == "walls") return ObjectLabelFrame::kWalls;
+  if (s == "both") return ObjectLabelFrame::kBoth;
+  throw Error("object labels must be delta, walls or both (got '" + s + "')");
+}
 
 const char* toString(ObjectFlowStatus s) {
   switch (s) {
@@ -266,24 +313,22 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
     }
   };
   const bool scaled = o.scaled_labels && !field.epipoleAtInfinity();
-  const bool walls = scaled && o.wall_labels && !straddlesEpipole(field, mask, roi);
+  const bool walls =
+      scaled && o.label_frame != ObjectLabelFrame::kDelta && !straddlesEpipole(field, mask, roi);
+  const bool two = walls && o.label_frame == ObjectLabelFrame::kBoth;
   const double min_offset = std::max(1.0, o.wall_min_offset_width * size.width);
   EpipolarSearch search = makeEpipolarSearch(field, roi, mask(roi), {0.f}, scaled);
-  cv::Mat norm1;  // walls: g = label value * norm1, search.scale = delta * norm1
-  if (walls) {
-    norm1 = wallNormalisation(field, roi, min_offset);
-    r.delta = search.scale.clone();
-    search.scale = search.scale.mul(norm1);
-  }
+  if (walls) r.delta = search.scale.clone();
   float median_g = 0;  // the inliers' median g: its sign says expansion / contraction
   {
-    std::vector<float> d_fwd, g_fwd;
+    std::vector<float> g_fwd;
+    std::vector<Eigen::Vector2d> at;
     inlier_pairs([&](const Eigen::Vector2d& a, const Eigen::Vector2d& b) {
-      const double g = field.disparity(a, b) / (scaled ? field.delta(a) : 1.0);
-      g_fwd.push_back(static_cast<float>(g));
-      d_fwd.push_back(static_cast<float>(walls ? g / atRoi(norm1, roi, a) : g));
+      g_fwd.push_back(static_cast<float>(field.disparity(a, b) / (scaled ? field.delta(a) : 1.0)));
+      at.push_back(a);
     });
-    search.steps = labelSteps(d_fwd, search, o, &r.disparity_min, &r.disparity_max);
+    setLabels(search, g_fwd, at, walls ? wallNormalisation(field, roi, min_offset) : cv::Mat(), two,
+              o, &r.disparity_min, &r.disparity_max);
     median_g = percentile(g_fwd, 0.5);
   }
   // Backward: image 2 -> image 1 over where the object landed, with the reverse geometry.
@@ -292,19 +337,17 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
     const bool back_scaled = o.scaled_labels && !back.epipoleAtInfinity();
     const cv::Rect roi2 = cv::boundingRect(mask2);
     EpipolarSearch s2 = makeEpipolarSearch(back, roi2, mask2(roi2), {0.f}, back_scaled);
-    cv::Mat norm2;
-    if (back_scaled && walls) {
-      norm2 = wallNormalisation(back, roi2, min_offset);
-      s2.scale = s2.scale.mul(norm2);
-    }
-    std::vector<float> d_bwd;
+    std::vector<float> g_bwd;
+    std::vector<Eigen::Vector2d> at;
     inlier_pairs([&](const Eigen::Vector2d& a, const Eigen::Vector2d& b) {
-      double v = back.disparity(b, a) / (back_scaled ? back.delta(b) : 1.0);
-      if (!norm2.empty()) v /= atRoi(norm2, roi2, b);
-      d_bwd.push_back(static_cast<float>(v));
+      g_bwd.push_back(
+          static_cast<float>(back.disparity(b, a) / (back_scaled ? back.delta(b) : 1.0)));
+      at.push_back(b);
     });
     float blo = 0, bhi = 0;
-    s2.steps = labelSteps(d_bwd, s2, o, &blo, &bhi);
+    setLabels(s2, g_bwd, at,
+              back_scaled && walls ? wallNormalisation(back, roi2, min_offset) : cv::Mat(), two, o,
+              &blo, &bhi);
     return s2;
   };
   const BidirectionalSgmResult both =
@@ -339,7 +382,9 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
   text << "ok: " << (r.background_F ? "background " : "") << (r.essential_F ? "essential " : "")
        << (r.held_out_background ? "(held-out matches) " : "") << "F from " << r.fit.num_inliers
        << "/" << r.fit.num_matches << " matches, rms " << r.fit.inlier_rms_px << " px; "
-       << search.steps.size() << (walls ? " wall-normalised" : (scaled ? " delta-scaled" : ""))
+       << search.steps.size()
+       << (two ? " delta-scaled + wall-normalised"
+               : (walls ? " wall-normalised" : (scaled ? " delta-scaled" : "")))
        << " labels [" << r.disparity_min << ", " << r.disparity_max << "] px; kept " << r.lr_kept
        << "/" << r.sgm_valid << " after LR";
   r.status_text = text.str();

@@ -326,20 +326,24 @@ TEST(ObjectFlow, HeldOutMatchesPreferTheTrueHypothesis) {
 
 namespace {
 
-// The left side of a van parked along the street, the plane X = -1.5 m between 4 and 14 m ahead
-// and from 0.6 m above to 1.4 m below the camera, seen before and after the camera moved 1 m
-// forward (the background's motion). Features as in PlaneScene, of the surface point (Y, Z);
-// between Z = 7 and 11 m their contrast is `weak` (a panel without texture).
+// A face of a van parked ahead on the left, seen before and after the camera moved 1 m forward
+// (the background's motion). Its side: the plane X = -1.5 m from 4 to 14 m ahead; its back: the
+// plane Z = 8 m from X = -3.5 to -1 m; both from 0.6 m above to 1.4 m below the camera.
+// Features as in PlaneScene, of the surface point; in a panel in the middle of the face (Z from
+// 7 to 11 m on the side, X from -2.8 to -1.7 m on the back) their contrast is `weak` (a panel
+// without texture).
 struct VanSide {
   cv::Size size{192, 112};
   Eigen::Matrix3d K;
   sf::RigidMotion motion{Eigen::Matrix3d::Identity(), Eigen::Vector3d(0, 0, -1)};
-  double x0 = -1.5, y_top = -0.6, y_bottom = 1.4, z_near = 4, z_far = 14;
-  double weak_near = 7, weak_far = 11, weak = 0.05;
+  bool back = false;                                                       // the side, or the back
+  double x0 = -1.5, y_top = -0.6, y_bottom = 1.4, z_near = 4, z_far = 14;  // the side
+  double z0 = 8, x_left = -3.5, x_right = -1.0;                            // the back
+  double weak = 0.05;
   int dim = 48;
   std::vector<Eigen::Vector3d> freq;
 
-  VanSide() {
+  explicit VanSide(bool back_face = false) : back(back_face) {
     K << 150, 0, 95.5, 0, 150, 55.5, 0, 0, 1;
     std::mt19937 rng(12);
     std::uniform_real_distribution<double> f(-20.0, 20.0), ph(0, 6.28);
@@ -347,10 +351,20 @@ struct VanSide {
   }
   // The side's point (camera-1 coordinates) on the ray from `o` along `v`, if it hits the side.
   std::optional<Eigen::Vector3d> hit(const Eigen::Vector3d& o, const Eigen::Vector3d& v) const {
+    if (back) {
+      const Eigen::Vector3d P = o + (z0 - o.z()) / v.z() * v;
+      if (P.y() < y_top || P.y() > y_bottom || P.x() < x_left || P.x() > x_right) return {};
+      return P;
+    }
     if (!(v.x() < 0)) return std::nullopt;
     const Eigen::Vector3d P = o + (x0 - o.x()) / v.x() * v;
     if (P.y() < y_top || P.y() > y_bottom || P.z() < z_near || P.z() > z_far) return std::nullopt;
     return P;
+  }
+  // The coordinate across the face and whether a point is on its weak panel.
+  double along(const Eigen::Vector3d& P) const { return back ? P.x() : P.z(); }
+  bool weakPanel(const Eigen::Vector3d& P) const {
+    return back ? P.x() > -2.8 && P.x() < -1.7 : P.z() > 7 && P.z() < 11;
   }
   std::optional<Eigen::Vector3d> hit1(int x, int y) const {
     return hit(Eigen::Vector3d::Zero(), K.inverse() * Eigen::Vector3d(x, y, 1));
@@ -363,8 +377,8 @@ struct VanSide {
         const Eigen::Vector3d r = K.inverse() * Eigen::Vector3d(x, y, 1);
         const auto P = second ? hit(back.t, back.R * r) : hit(Eigen::Vector3d::Zero(), r);
         // Off the side: a texture of the pixel (the street behind, which moves otherwise).
-        const double a = P ? P->y() : 0.37 * x, b = P ? P->z() : 0.23 * y + (second ? 5 : 0);
-        const double contrast = P && P->z() > weak_near && P->z() < weak_far ? weak : 1.0;
+        const double a = P ? P->y() : 0.37 * x, b = P ? along(*P) : 0.23 * y + (second ? 5 : 0);
+        const double contrast = P && weakPanel(*P) ? weak : 1.0;
         for (int c = 0; c < dim; ++c)
           f.at(x, y)[c] = static_cast<float>(
               contrast * std::sin(freq[c].x() * a + freq[c].y() * b + freq[c].z()));
@@ -392,7 +406,7 @@ struct VanSide {
     for (int y = 0; y < size.height; y += 3) {
       for (int x = 0; x < size.width; x += 3) {
         const auto P = hit1(x, y);
-        if (!P || (P->z() > weak_near && P->z() < weak_far)) continue;
+        if (!P || weakPanel(*P)) continue;
         cv::Vec2f f = trueFlow(*P, x, y);
         if (u(rng) < 0.1)
           f += cv::Vec2f(static_cast<float>(off(rng)), static_cast<float>(off(rng)));
@@ -409,7 +423,7 @@ struct VanSide {
     for (int y = 0; y < size.height; ++y) {
       for (int x = 0; x < size.width; ++x) {
         const auto P = hit1(x, y);
-        if (!P || !(P->z() > weak_near && P->z() < weak_far)) continue;
+        if (!P || !weakPanel(*P)) continue;
         ++n;
         if (!out.valid.at<uchar>(y, x)) continue;
         ++valid;
@@ -429,20 +443,21 @@ struct VanSide {
 // 1 px at its far end to 19 px at its near end, and so does g = omega / (1 - omega), but the
 // wall-normalised label is one value all along it. Across a panel without texture SGM's
 // smoothness then carries the right label in from both ends, where delta-scaled labels carry
-// two different ones.
+// two different ones; with both label families SGM takes the walls' one.
 TEST(ObjectFlow, WallNormalisedLabelsCarryTheSideOfAParkedVanAcrossATexturelessPanel) {
-  ASSERT_FALSE(sf::ObjectFlowOptions().wall_labels);  // the default: delta-scaled labels
   const VanSide s;
   const sf::FeatureMap f1 = s.features(false), f2 = s.features(true);
   const sf::FlowField m = s.matches();
   sf::ObjectFlowInputs in;
   in.background_F = sf::fundamentalFromMotion(s.K, s.motion);
   in.intrinsics_known = true;
-  sf::ObjectFlowOptions wall_options;
-  wall_options.wall_labels = true;
+  sf::ObjectFlowOptions wall_options, delta_options;
+  wall_options.label_frame = sf::ObjectLabelFrame::kWalls;
+  delta_options.label_frame = sf::ObjectLabelFrame::kDelta;
   const sf::ObjectFlowResult walls =
       sf::estimateObjectFlow(f1, f2, s.mask(), m, s.K, 3, wall_options, in);
-  const sf::ObjectFlowResult scaled = sf::estimateObjectFlow(f1, f2, s.mask(), m, s.K, 3, {}, in);
+  const sf::ObjectFlowResult scaled =
+      sf::estimateObjectFlow(f1, f2, s.mask(), m, s.K, 3, delta_options, in);
   ASSERT_EQ(walls.status, sf::ObjectFlowStatus::kOk) << walls.status_text;
   ASSERT_EQ(scaled.status, sf::ObjectFlowStatus::kOk) << scaled.status_text;
   EXPECT_TRUE(walls.background_F) << walls.status_text;
@@ -456,17 +471,53 @@ TEST(ObjectFlow, WallNormalisedLabelsCarryTheSideOfAParkedVanAcrossATexturelessP
   EXPECT_LT(wrong_w, 1.0) << walls.status_text;
   EXPECT_LT(right_s, 75.0) << scaled.status_text;
   EXPECT_GT(right_w, right_s + 20.0);
+  // Both label families (the default): SGM picks the walls' family along the side.
+  ASSERT_EQ(sf::ObjectFlowOptions().label_frame, sf::ObjectLabelFrame::kBoth);
+  const sf::ObjectFlowResult both = sf::estimateObjectFlow(f1, f2, s.mask(), m, s.K, 3, {}, in);
+  ASSERT_EQ(both.status, sf::ObjectFlowStatus::kOk) << both.status_text;
+  EXPECT_NE(both.status_text.find("delta-scaled + wall-normalised"), std::string::npos)
+      << both.status_text;
+  double right_b = 0, wrong_b = 0;
+  s.scorePanel(both.flow, &right_b, &wrong_b);
+  EXPECT_GT(right_b, 90.0) << both.status_text;  // measured: 100 %, none wrong
+  EXPECT_LT(wrong_b, 1.0) << both.status_text;
 }
 
 // A car ahead on both sides of the vertical through its epipole shows its back: with
-// wall_labels it keeps the delta-scaled labels (and the accuracy of OncomingCarExpansion).
+// wall labels it keeps the delta-scaled labels (and the accuracy of OncomingCarExpansion).
 TEST(ObjectFlow, AnObjectAcrossItsEpipoleKeepsDeltaScaledLabels) {
   const PlaneScene s(sf::RigidMotion(sf::rotationY(0.02), Eigen::Vector3d(0.1, 0.0, -1.5)));
   sf::ObjectFlowOptions wall_options;
-  wall_options.wall_labels = true;
+  wall_options.label_frame = sf::ObjectLabelFrame::kWalls;
   const sf::ObjectFlowResult r = sf::estimateObjectFlow(
       s.features(false), s.features(true), s.mask(), s.matches(3, 0.2), s.K, 7, wall_options);
   ASSERT_EQ(r.status, sf::ObjectFlowStatus::kOk) << r.status_text;
   EXPECT_NE(r.status_text.find("delta-scaled"), std::string::npos) << r.status_text;
   EXPECT_TRUE(r.delta.empty());
+}
+
+// The van's back instead: a surface at constant depth, one delta-scaled label across the panel,
+// where the wall labels change along it. Both families: SGM takes the delta-scaled one.
+TEST(ObjectFlow, BothLabelFamiliesCarryTheBackOfAParkedVanAcrossATexturelessPanel) {
+  const VanSide s(true);
+  const sf::FeatureMap f1 = s.features(false), f2 = s.features(true);
+  const sf::FlowField m = s.matches();
+  sf::ObjectFlowInputs in;
+  in.background_F = sf::fundamentalFromMotion(s.K, s.motion);
+  in.intrinsics_known = true;
+  double right[3] = {0, 0, 0}, wrong[3] = {0, 0, 0};
+  const sf::ObjectLabelFrame frames[3] = {
+      sf::ObjectLabelFrame::kDelta, sf::ObjectLabelFrame::kWalls, sf::ObjectLabelFrame::kBoth};
+  for (int i = 0; i < 3; ++i) {
+    sf::ObjectFlowOptions o;
+    o.label_frame = frames[i];
+    const sf::ObjectFlowResult r = sf::estimateObjectFlow(f1, f2, s.mask(), m, s.K, 3, o, in);
+    ASSERT_EQ(r.status, sf::ObjectFlowStatus::kOk) << r.status_text;
+    s.scorePanel(r.flow, &right[i], &wrong[i]);
+    EXPECT_LT(wrong[i], 1.0) << r.status_text;
+  }
+  // Measured: 100 % (delta-scaled), 65.8 % (walls), 100 % (both) of the panel within 1 px.
+  EXPECT_GT(right[0], 90.0);
+  EXPECT_LT(right[1], 80.0);
+  EXPECT_GT(right[2], 90.0);
 }

@@ -42,8 +42,22 @@ struct EpipolarSearch {
   cv::Mat direction;         // CV_32FC2, roi size: unit search direction
   cv::Mat scale;             // CV_32F, roi size; empty = 1 everywhere
   std::vector<float> steps;  // label k -> scale(p) * steps[k] pixels along the line
+  // A second label family (two parameterisations for SGM to choose between per pixel): labels
+  // k >= second_from mean second_scale(p) * steps[k] pixels instead. second_scale: CV_32F, roi
+  // size, or empty (one family; second_from is then ignored). Sub-pixel labels interpolate
+  // within a family only. The SGM kernel sees one chain of labels, so the last label of the
+  // first family and the first of the second are one P1 step apart: both are ends of their
+  // ranges, rarely the neighbours' winners.
+  cv::Mat second_scale;
+  int second_from = 0;
 
   int labels() const { return static_cast<int>(steps.size()); }
+  bool twoFamilies() const { return !second_scale.empty() && second_from > 0; }
+  // The per-pixel scale of integer label k at roi pixel (x, y).
+  float scaleOf(int x, int y, int k) const {
+    if (twoFamilies() && k >= second_from) return second_scale.at<float>(y, x);
+    return scale.empty() ? 1.f : scale.at<float>(y, x);
+  }
   // Disparity in pixels of a (sub-pixel) label at roi pixel (x, y); labels between two steps
   // interpolate linearly.
   float disparity(int x, int y, float label) const;

@@ -25,6 +25,11 @@ enum class ObjectFlowStatus {
 };
 const char* toString(ObjectFlowStatus s);
 
+// What one label of an object's SGM means (ObjectFlowOptions::label_frame).
+enum class ObjectLabelFrame { kDelta, kWalls, kBoth };
+const char* toString(ObjectLabelFrame f);
+ObjectLabelFrame parseObjectLabelFrame(const std::string& s);  // delta|walls|both, throws Error
+
 struct ObjectFlowOptions {
   FundamentalOptions fundamental;  // RANSAC 8-point (inlier threshold, iterations, ...)
   EpipolarCostOptions cost;        // aggregation 5x5 x 4, cost units
@@ -44,23 +49,25 @@ struct ObjectFlowOptions {
   // P2 at every step. Unlike a vz-ratio, g needs no motion in depth: with the epipole at
   // infinity (a car crossing in front of a static camera) the labels are plain disparities.
   bool scaled_labels = true;
-  // With scaled_labels and a finite epipole, g = h * max(|u|, min_offset) instead, (u, v) the
-  // de-rotated pixel's offset from the epipole, min_offset = wall_min_offset_width * the
-  // image width: a run of one label h is then a vertical plane that contains the object's
-  // translation -- the long side of a car parked along the street or driving along its heading,
-  // whose disparity and g change all along it (the background's kPlanesThroughEpipole for its
-  // facades; not in the paper). A face at constant depth (a car's back) spans several labels
-  // instead, so an object on both sides of the vertical through its epipole (a car ahead in the
-  // lane: the back is what is seen) keeps the delta-scaled labels. Validation (sf_run --scale
-  // 0.5, Fl-fg occ; seed 2002 24 pairs / seed 3003 12 pairs): delta-scaled 25.99 / 32.29; walls
-  // everywhere 25.53 / 30.97 (min offset W / 64), 25.40 / 30.87 (W / 16), 25.38 / 31.26 (W / 8);
-  // with max(|u|, |v|) for the roofs too 25.65 / 30.98; not on straddling objects 25.41 /
-  // 30.89 (W / 64). But on the test scenes (seed 4242 6 and 12 pairs, the 1242x375 drive)
-  // 26.86 / 27.45 / 32.31 -> 31.04 / 30.27 / 31.63: where a big textureless back faces the
-  // camera off to one side (a truck parked ahead on the right) it now spans many labels, and
-  // SGM holds it at the side's values. Off by default; a choice per pixel between the two label
-  // sets (two label families, a jump between them costing P2) is what it needs.
-  bool wall_labels = false;
+  // kWalls: with scaled_labels and a finite epipole, g = h * max(|u|, min_offset) instead, (u, v)
+  // the de-rotated pixel's offset from the epipole, min_offset = wall_min_offset_width * the image
+  // width: a run of one label h is then a vertical plane that contains the object's translation --
+  // the long side of a car parked along the street or driving along its heading, whose disparity
+  // and g change all along it (the background's kPlanesThroughEpipole for its facades; not in the
+  // paper). A face at constant depth (a car's back) spans several labels instead, so an object on
+  // both sides of the vertical through its epipole (a car ahead in the lane: the back is what is
+  // seen) keeps the delta-scaled labels. Validation (sf_run --scale 0.5, Fl-fg occ; seed 2002 24
+  // pairs / seed 3003 12 pairs): delta-scaled 25.99 / 32.29; walls everywhere 25.53 / 30.97 (min
+  // offset W / 64), 25.40 / 30.87 (W / 16), 25.38 / 31.26 (W / 8); with max(|u|, |v|) for the roofs
+  // too 25.65 / 30.98; not on straddling objects 25.41 / 30.89 (W / 64). But on the test scenes
+  // (seed 4242 6 and 12 pairs, the 1242x375 drive) 26.86 / 27.45 / 32.31 -> 31.04 / 30.27 / 31.63:
+  // where a big textureless back faces the camera off to one side (a truck parked ahead on the
+  // right) it now spans many labels, and SGM holds it at the side's values.
+  // kBoth (the default): both label sets as two families of one search (EpipolarSearch::
+  // second_scale), so SGM chooses per pixel, a change of family costing P2 (objects across
+  // their epipole: the delta-scaled family only); twice the labels. Fl-fg 23.06 / 30.89 on the
+  // validation sets, and on the test sets 26.32 / 26.06 / 31.94 (Fl-bg unchanged).
+  ObjectLabelFrame label_frame = ObjectLabelFrame::kBoth;
   double wall_min_offset_width = 1.0 / 64;
   double disparity_percentile = 0.05;
   int max_labels = 192;
@@ -122,7 +129,8 @@ struct ObjectFlowResult {
   // median label expands (the object approaches), -1 otherwise.
   EpipolarSearch search;
   cv::Mat kept_labels;
-  cv::Mat delta;  // roi-sized CV_32F distance to the epipole when search.scale is not (wall_labels)
+  cv::Mat
+      delta;  // roi-sized CV_32F distance to the epipole when search.scale is not (kWalls, kBoth)
   double depth_sign = 1.0;
   double seconds = 0;
 };
