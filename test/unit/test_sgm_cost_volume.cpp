@@ -377,3 +377,55 @@ TEST(ScoreAggregation, HandCase) {
 }
 
 }  // namespace semantic_flow
+
+namespace semantic_flow {
+
+// Two label families (EpipolarSearch::second_scale): image B is image A shifted by 12 px along
+// the (horizontal) lines; the first family (scale 1, 0..5 px) cannot reach it, the second (scale
+// 4, steps 2, 3, 4) has it at its middle label. The costs are read at each family's own scale,
+// and a sub-pixel label never mixes the families.
+TEST(EpipolarCostVolume, TwoLabelFamiliesEachUseTheirOwnScale) {
+  const Scene sc;
+  const Eigen::Matrix3d F =
+      fundamentalFromMotion(sc.K, Eigen::Matrix3d::Identity(), Eigen::Vector3d(0.5, 0, 0));
+  const cv::Mat m = sc.mask();
+  const EpipolarLineField field(F, sc.size, sc.K, m);
+  const cv::Rect roi = cv::boundingRect(m);
+  EpipolarSearch s = makeEpipolarSearch(field, roi, m(roi), {0, 1, 2, 3, 4, 5}, false);
+  s.second_from = s.labels();
+  s.steps.insert(s.steps.end(), {2.f, 3.f, 4.f});
+  s.second_scale = cv::Mat(roi.size(), CV_32F, cv::Scalar(4));
+  ASSERT_TRUE(s.twoFamilies());
+  const float dir = s.direction.at<cv::Vec2f>(0, 0)[0];
+  ASSERT_NEAR(std::abs(dir), 1.0, 1e-3);
+  const Texture tex(sc.dim, 9);
+  const FeatureMap fa = sc.features(tex, [](const Eigen::Vector2d& p) { return p; });
+  const FeatureMap fb = sc.features(
+      tex, [&](const Eigen::Vector2d& p) { return Eigen::Vector2d(p.x() - 12 * dir, p.y()); });
+  EpipolarCostOptions exact;
+  exact.int8 = false;
+  exact.aggregation_iterations = 0;
+  const CostVolume c = buildEpipolarCostVolume(fa, fb, s, exact);
+  const int right = s.second_from + 1;
+  int n = 0, won = 0;
+  for (int y = 0; y < roi.height; ++y)
+    for (int x = 0; x < roi.width; ++x) {
+      const cv::Point2f q = s.origin.at<cv::Vec2f>(y, x);
+      if (!m.at<uchar>(y + roi.y, x + roi.x) || q.x + 12 * dir < 0 || q.x + 12 * dir > 159)
+        continue;
+      const int16_t* costs = c.at(y, x);
+      won += std::min_element(costs, costs + s.labels()) - costs == right;
+      ++n;
+    }
+  EXPECT_GT(won, 0.95 * n) << won << " of " << n;
+  // Sub-pixel labels stay in their family: just below the boundary the first family's last
+  // step (5 px), just above it the second's first (4 * 2 = 8 px).
+  EXPECT_FLOAT_EQ(s.disparity(3, 3, s.second_from - 0.6f), 5.f);
+  EXPECT_FLOAT_EQ(s.disparity(3, 3, s.second_from - 0.4f), 8.f);
+  EXPECT_FLOAT_EQ(s.disparity(3, 3, s.second_from + 0.5f), 10.f);
+  EXPECT_FLOAT_EQ(s.disparity(3, 3, 2.5f), 2.5f);
+  const cv::Point2f p = s.position(3, 3, static_cast<float>(right));
+  EXPECT_NEAR(p.x, s.origin.at<cv::Vec2f>(3, 3)[0] + 12 * dir, 1e-3);
+}
+
+}  // namespace semantic_flow
