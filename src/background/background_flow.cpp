@@ -131,7 +131,11 @@ cv::Mat labelNormalisation(const EpipolarLineField& field, cv::Size size, const 
                            BackgroundFlowOptions::LabelFrame frame,
                            const BackgroundFlowOptions& o) {
   cv::Mat n(size, CV_32F, cv::Scalar(1));
-  if (frame != BackgroundFlowOptions::LabelFrame::kPlanesThroughEpipole) return n;
+  // kBoth: this is its first family's (the second is kOmega's, n = 1).
+  if (frame != BackgroundFlowOptions::LabelFrame::kPlanesThroughEpipole &&
+      frame != BackgroundFlowOptions::LabelFrame::kBoth) {
+    return n;
+  }
   const Eigen::Vector2d e = field.epipole();
   const double min_offset = std::max(1.0, o.min_offset_width * size.width);
   cv::parallel_for_(cv::Range(0, size.height), [&](const cv::Range& r) {
@@ -484,7 +488,8 @@ BackgroundFlowOptions::LabelFrame parseLabelFrame(const std::string& name) {
   if (name == "omega") return Frame::kOmega;
   if (name == "planes") return Frame::kPlanesThroughEpipole;
   if (name == "auto") return Frame::kAuto;
-  throw Error("background labels must be omega, planes or auto (got '" + name + "')");
+  if (name == "both") return Frame::kBoth;
+  throw Error("background labels must be omega, planes, both or auto (got '" + name + "')");
 }
 
 const char* toString(BackgroundFlowOptions::LabelFrame f) {
@@ -495,6 +500,8 @@ const char* toString(BackgroundFlowOptions::LabelFrame f) {
       return "planes";
     case BackgroundFlowOptions::LabelFrame::kAuto:
       return "auto";
+    case BackgroundFlowOptions::LabelFrame::kBoth:
+      return "both";
   }
   return "?";
 }
@@ -687,7 +694,7 @@ BackgroundFlowResult estimateBackgroundFlow(
                       ? o.label_frame
                       : (!foreground.empty() && cv::countNonZero(foreground) > 0
                              ? BackgroundFlowOptions::LabelFrame::kPlanesThroughEpipole
-                             : BackgroundFlowOptions::LabelFrame::kOmega);
+                             : BackgroundFlowOptions::LabelFrame::kBoth);
   const cv::Mat norm1 = labelNormalisation(field, size, background, r.label_frame, o);
   std::vector<double> g_fwd, h_fwd;
   for (size_t i = 0; i < p1.size(); ++i) {
@@ -705,15 +712,25 @@ BackgroundFlowResult estimateBackgroundFlow(
     r.status_text = "failed: no SIFT inlier farther than range_min_delta_px from the epipole";
     return r;
   }
+  const bool two = r.label_frame == BackgroundFlowOptions::LabelFrame::kBoth;
   const std::vector<float> steps =
       omegaSteps(h_fwd, sampleValues(r.delta.mul(norm1), background, 4), o, &r.reference_delta);
-  for (float g : steps) r.omega_labels.push_back(g / (1 + g));
+  // kBoth: the plain vz-ratio labels as a second family.
+  const std::vector<float> plain_steps =
+      two ? omegaSteps(g_fwd, sampleValues(r.delta, background, 4), o, nullptr)
+          : std::vector<float>();
+  for (const auto* family : {&steps, &plain_steps})
+    for (float g : *family) r.omega_labels.push_back(g / (1 + g));
   {
     double n_max = 1;
     cv::minMaxLoc(norm1, nullptr, &n_max, nullptr, nullptr, background);
     // kMinG as in omegaSteps, which holds the labels there only for n <= 1.
-    const double lo = std::max(steps.front() * (steps.front() < 0 ? n_max : 1.0), kMinG);
-    const double hi = std::max(steps.back() * (steps.back() > 0 ? n_max : 1.0), lo);
+    double lo = std::max(steps.front() * (steps.front() < 0 ? n_max : 1.0), kMinG);
+    double hi = std::max(steps.back() * (steps.back() > 0 ? n_max : 1.0), lo);
+    if (two) {
+      lo = std::min<double>(lo, plain_steps.front());
+      hi = std::max<double>(hi, plain_steps.back());
+    }
     r.omega_min = static_cast<float>(lo / (1 + lo));
     r.omega_max = static_cast<float>(hi / (1 + hi));
   }
@@ -721,7 +738,16 @@ BackgroundFlowResult estimateBackgroundFlow(
 
   // ---- 3. SGM over omega, forward and backward, LR check
   const cv::Rect roi = cv::boundingRect(background);
+  // Two families: labels [0, steps.size()) scale delta * n, the plain ones after them delta.
+  // Call before the first family's scale is normalised: the plain family keeps delta.
+  const auto withPlainFamily = [](EpipolarSearch& s, const std::vector<float>& plain) {
+    if (plain.empty()) return;
+    s.second_scale = s.scale.clone();
+    s.second_from = s.labels();
+    s.steps.insert(s.steps.end(), plain.begin(), plain.end());
+  };
   EpipolarSearch search = makeEpipolarSearch(field, roi, background(roi), steps, true);
+  withPlainFamily(search, plain_steps);
   search.scale = search.scale.mul(norm1(roi));
   auto make_backward = [&](const cv::Mat& mask2) {
     const EpipolarLineField back(r.F_used.transpose(), size, K, mask2);
@@ -739,21 +765,27 @@ BackgroundFlowResult estimateBackgroundFlow(
                                 false);
     }
     const cv::Mat norm2 = labelNormalisation(back, size, mask2, r.label_frame, o);
-    std::vector<double> gb, deltas;
+    std::vector<double> gb, deltas, gb_plain, deltas_plain;
     for (size_t i = 0; i < p1.size(); ++i) {
       if (!inliers[i]) continue;
       const Eigen::Vector2d a(p2[i].x, p2[i].y), b(p1[i].x, p1[i].y);
       const double da = back.delta(a);
-      if (da >= o.range_min_delta_px) gb.push_back(back.disparity(a, b) / da / valueAt(norm2, a));
+      if (da < o.range_min_delta_px) continue;
+      gb_plain.push_back(back.disparity(a, b) / da);
+      gb.push_back(gb_plain.back() / valueAt(norm2, a));
     }
-    for (int y = 0; y < size.height; y += 4)
-      for (int x = 0; x < size.width; x += 4)
-        if (mask2.at<uchar>(y, x))
-          deltas.push_back(back.delta(Eigen::Vector2d(x, y)) * norm2.at<float>(y, x));
-    if (deltas.empty()) deltas.push_back(r.reference_delta);
-    if (gb.empty()) gb.push_back(0.0);
+    for (int y = 0; y < size.height; y += 4) {
+      for (int x = 0; x < size.width; x += 4) {
+        if (!mask2.at<uchar>(y, x)) continue;
+        deltas_plain.push_back(back.delta(Eigen::Vector2d(x, y)));
+        deltas.push_back(deltas_plain.back() * norm2.at<float>(y, x));
+      }
+    }
+    if (deltas.empty()) deltas = deltas_plain = {r.reference_delta};
+    if (gb.empty()) gb = gb_plain = {0.0};
     EpipolarSearch s2 =
         makeEpipolarSearch(back, roi2, mask2(roi2), omegaSteps(gb, deltas, o, nullptr), true);
+    if (two) withPlainFamily(s2, omegaSteps(gb_plain, deltas_plain, o, nullptr));
     s2.scale = s2.scale.mul(norm2(roi2));
     return s2;
   };
@@ -765,7 +797,13 @@ BackgroundFlowResult estimateBackgroundFlow(
     for (int x = 0; x < roi.width; ++x) {
       const float l = both.kept.at<float>(y, x);
       if (!(l >= 0) || !search.mask.at<uchar>(y, x)) continue;
-      const double g = std::max(gOfLabel(steps, l) * norm1.at<float>(y + roi.y, x + roi.x), kMinG);
+      // The label's family (EpipolarSearch::disparity's rule): the plain labels have n = 1.
+      const bool plain = two && l >= search.second_from - 0.5f;
+      const double g =
+          std::max(plain ? gOfLabel(plain_steps, std::max(l - search.second_from, 0.f))
+                         : gOfLabel(steps, std::min(l, static_cast<float>(steps.size() - 1))) *
+                               norm1.at<float>(y + roi.y, x + roi.x),
+                   kMinG);
       r.omega_sgm.at<float>(y + roi.y, x + roi.x) = static_cast<float>(g / (1 + g));
     }
   }
@@ -804,9 +842,10 @@ BackgroundFlowResult estimateBackgroundFlow(
          << (use_e ? r.essential.num_inliers : r.fit.num_inliers) << "/" << p1.size()
          << " SIFT matches; epipole (";
   }
-  text << r.epipole.x() << ", " << r.epipole.y() << "); " << steps.size() << " "
-       << (r.label_frame == BackgroundFlowOptions::LabelFrame::kOmega ? "omega"
-                                                                      : "plane-normalised")
+  text << r.epipole.x() << ", " << r.epipole.y() << "); " << search.labels() << " "
+       << (r.label_frame == BackgroundFlowOptions::LabelFrame::kOmega
+               ? "omega"
+               : (two ? "plane-normalised + omega" : "plane-normalised"))
        << " labels, omega [" << r.omega_min << ", " << r.omega_max << "] (delta_ref "
        << r.reference_delta << " px); SGM " << r.sgm_valid << ", LR kept " << r.lr_kept << "/"
        << r.background_pixels;

@@ -119,10 +119,10 @@ void addPipelineArguments(CliArgs& args) {
               "background matches within this many processing pixels of the image border are "
               "dropped before the extrapolation (0 = keep them)",
               false, std::to_string(d.background.sgm_border_margin_px))
-      .option("background-labels", "auto|planes|omega",
+      .option("background-labels", "auto|planes|omega|both",
               "background SGM labels: a run of one label is a plane through the epipole (the road, "
-              "the facades) or a constant depth (omega, the paper); auto: planes when instance "
-              "masks are given",
+              "the facades) or a constant depth (omega, the paper), or both label sets for SGM to "
+              "choose from; auto: planes when instance masks are given, both without",
               false, toString(d.background.label_frame))
       .option("extrapolation-samples", "N",
               "vz-ratio samples on the line through the epipole (paper: 50)", false,

@@ -437,7 +437,8 @@ TEST(BackgroundFlow, SgmExtrapolationAndPlanesOnAStreet) {
 // the true vz-ratio changes at every few pixels: plain vz-ratio labels have to step there, P1
 // at each step, which the weak scores cannot pay, and the left-right check then rejects what
 // SGM made of the band. Labels normalised to planes through the epipole hold one label along
-// both, so more of the band is matched. Neither lets wrong matches through.
+// both, so more of the band is matched. Neither lets wrong matches through. Both label families
+// (kAuto without masks) match as much of the band, and the far wall at constant depth too.
 TEST(BackgroundFlow, PlaneNormalisedLabelsMatchMoreOfAWeaklyTexturedRoadAndFacade) {
   Street s(forwardDrive());
   const auto weak = [](const Eigen::Vector3d& X) {
@@ -464,8 +465,12 @@ TEST(BackgroundFlow, PlaneNormalisedLabelsMatchMoreOfAWeaklyTexturedRoadAndFacad
   ASSERT_EQ(planes.status, sf::BackgroundStatus::kOk) << planes.status_text;
   EXPECT_EQ(planes.label_frame, Frame::kPlanesThroughEpipole);
   EXPECT_NE(planes.status_text.find("plane-normalised"), std::string::npos);
-  // Without instance masks kAuto keeps the plain labels (the background may hold cars).
-  EXPECT_EQ(run(Frame::kAuto).label_frame, Frame::kOmega);
+  // Without instance masks kAuto adds the plain labels as a second family (the background may
+  // hold cars, at nearly constant depth).
+  const sf::BackgroundFlowResult both = run(Frame::kAuto);
+  EXPECT_EQ(both.label_frame, Frame::kBoth);
+  EXPECT_NE(both.status_text.find("plane-normalised + omega"), std::string::npos)
+      << both.status_text;
   const cv::Mat rest = band == 0;
   const Score a = score(s, omega.flow_sgm, band, true), b = score(s, planes.flow_sgm, band, true);
   const Score ra = score(s, omega.flow_sgm, rest, true), rb = score(s, planes.flow_sgm, rest, true);
@@ -484,6 +489,15 @@ TEST(BackgroundFlow, PlaneNormalisedLabelsMatchMoreOfAWeaklyTexturedRoadAndFacad
   EXPECT_LT(ra.fl, 2.0);
   EXPECT_LT(rb.fl, 2.0);
   EXPECT_GT(rb.density, 50.0);
+  const Score c = score(s, both.flow_sgm, band, true), rc = score(s, both.flow_sgm, rest, true);
+  std::cout << "both families: band Fl " << c.fl << " % at " << c.density << " %, elsewhere "
+            << rc.fl << " % at " << rc.density << " %\n";
+  // Measured: 60.8 % of the band, none wrong; elsewhere 0.03 % wrong: the far wall takes the
+  // plain family.
+  EXPECT_GT(c.density, 50.0);
+  EXPECT_LT(c.fl, 2.0);
+  EXPECT_LT(rc.fl, rb.fl);
+  EXPECT_GT(rc.density, 50.0);
 }
 
 TEST(BackgroundFlow, MatchesNextToTheForegroundOrTheBorderAreDroppedBeforeTheFill) {

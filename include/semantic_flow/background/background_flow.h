@@ -121,16 +121,21 @@ struct BackgroundFlowOptions {
   //    below the epipole, the facades beside it. SGM's P1 then no longer holds texture-less
   //    road and facades at one depth (not in the paper; it follows from its own observation
   //    that omega is proportional to delta, which the extrapolation uses).
+  //  - kBoth: the two as two label families of one search (EpipolarSearch::second_scale), SGM
+  //    choosing per pixel, a change of family costing P2; twice the labels.
   //  - kAuto: kPlanesThroughEpipole when the foreground has pixels (instance masks given: what
-  //    is left is the static structure), kOmega otherwise: without masks the background holds
-  //    the cars too, surfaces at nearly constant depth.
+  //    is left is the static structure), kBoth otherwise: without masks the background holds
+  //    the cars too, surfaces at nearly constant depth, beside the road and the facades.
   // Validation (sf_run --scale 0.5, Fl-bg occ; seed 2002 24 pairs / seed 3003 12 pairs):
   // kOmega 14.03 / 16.55; kPlanesThroughEpipole with wall_slope 0.1 / 0.15 / 0.2 / 0.25 / 0.4
   // (min offset 20 px) 12.24 / 12.16 / 12.03 / 12.23 / 14.00 and 14.57 / 14.39 / 14.77 /
   // 15.00 / -; with 0.15 and a min offset of 5 / 10 / 20 / 40 px 12.24 / 11.97 / 12.16 / 12.47
   // and 14.44 / 14.42 / 14.39 / 14.87. On ../shared/data/kitti without masks (the oncoming car
   // of toolkit_2015 is then background) planes were worse: Fl-all 12.56 -> 14.68 at half scale.
-  enum class LabelFrame { kOmega, kPlanesThroughEpipole, kAuto };
+  // kBoth (fifteenth session): with masks Fl-bg 12.29 / 14.57 against planes' 11.93 / 14.44;
+  // without masks (sf_run --masks none, Fl-all occ on the seed 2002 set) omega 19.58, planes
+  // 20.12, both 18.64; then on ../shared/data/kitti (no masks) 12.56 -> 12.08 at half scale.
+  enum class LabelFrame { kOmega, kPlanesThroughEpipole, kAuto, kBoth };
   LabelFrame label_frame = LabelFrame::kAuto;
   // kPlanesThroughEpipole: n(p) = max(v, wall_slope * |u|, min_offset) / its
   // reference_delta_percentile over the background, min_offset = min_offset_width * the image
