@@ -70,11 +70,12 @@ EpipolarFit scoreBackgroundF(const Eigen::Matrix3d& F, const std::vector<cv::Poi
   return fit;
 }
 
-// The search's labels from the inlier matches' values along their lines: disparities in pixels,
-// or with a per-pixel scale (search.scale = delta_p) disparities divided by delta_p. Range: the
-// percentiles of ObjectFlowOptions widened by the margin (in pixels at the object's median
-// delta_p); spacing 1 px at the object's pixel farthest from the epipole. lo/hi come back in
-// pixels (at the median delta_p) for the status text.
+// One label family's steps from the inlier matches' values along their lines: disparities in
+// pixels (`scale` empty), or with a per-pixel scale (roi-sized, over the `mask` pixels: delta_p,
+// or delta_p times the wall normalisation) disparities divided by it. Range: the percentiles of
+// ObjectFlowOptions widened by the margin (in pixels at the object's median scale); spacing 1 px
+// at the object's pixel of the largest scale. lo/hi come back in pixels (at the median scale)
+// for the status text.
 std::vector<float> labelSteps(const std::vector<float>& values, const cv::Mat& scale,
                               const cv::Mat& mask, const ObjectFlowOptions& o, float* lo_px,
                               float* hi_px) {
