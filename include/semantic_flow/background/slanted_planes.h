@@ -114,7 +114,7 @@ SlantedPlaneResult fitSlantedPlanes(const cv::Mat& image, const cv::Mat& omega,
 // valid where the planes gave a finite omega < 1. image1: frame 1 (the features' size). Throws
 // Error when the search has no per-pixel scale or sizes disagree. `delta` (roi-sized CV_32F):
 // the pixels' distance to the epipole when the search's scale is not that distance itself (labels
-// normalised further, ObjectFlowOptions::wall_labels); empty = the scale.
+// normalised further, ObjectFlowOptions::label_frame); empty = the scale.
 FlowField slantedPlaneFlow(const cv::Mat& image1, const EpipolarSearch& search, const cv::Mat& kept,
                            double depth_sign, const SlantedPlaneOptions& options = {},
                            const cv::Mat& delta = cv::Mat());

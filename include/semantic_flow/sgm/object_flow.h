@@ -129,8 +129,9 @@ struct ObjectFlowResult {
   // median label expands (the object approaches), -1 otherwise.
   EpipolarSearch search;
   cv::Mat kept_labels;
-  cv::Mat
-      delta;  // roi-sized CV_32F distance to the epipole when search.scale is not (kWalls, kBoth)
+  // Roi-sized CV_32F distance to the epipole when search.scale is not that (kWalls), or when
+  // a second label family scales otherwise (kBoth); empty otherwise.
+  cv::Mat delta;
   double depth_sign = 1.0;
   double seconds = 0;
 };
