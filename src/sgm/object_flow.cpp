@@ -105,28 +105,26 @@ std::vector<float> labelSteps(const std::vector<float>& values, const cv::Mat& s
 }
 
 // ObjectFlowOptions::label_frame kWalls / kBoth: max(|u|, min_offset) over the search's roi, (u, v)
-// the de-rotated pixel's offset from the epipole of `field`.
-cv::Mat wallNormalisation(const EpipolarLineField& field, const cv::Rect& roi, double min_offset) {
-  cv::Mat n(roi.size(), CV_32F);
-  const Eigen::Vector2d e = field.epipole();
-  for (int y = 0; y < roi.height; ++y)
-    for (int x = 0; x < roi.width; ++x) {
-      const Eigen::Vector2d d = field.rotated(Eigen::Vector2d(x + roi.x, y + roi.y)) - e;
-      n.at<float>(y, x) = static_cast<float>(std::max(std::abs(d.x()), min_offset));
+// the de-rotated pixel's offset from the epipole (the search's origin minus its epipole).
+cv::Mat wallNormalisation(const EpipolarSearch& s, double min_offset) {
+  cv::Mat n(s.roi.size(), CV_32F);
+  for (int y = 0; y < s.roi.height; ++y)
+    for (int x = 0; x < s.roi.width; ++x) {
+      const double u = s.origin.at<cv::Vec2f>(y, x)[0] - s.epipole.x;
+      n.at<float>(y, x) = static_cast<float>(std::max(std::abs(u), min_offset));
     }
   return n;
 }
 
-// Whether the object's pixels lie on both sides of the vertical through the epipole (de-rotated
-// coordinates): then the camera looks at its back or front, and its sides, if any, are seen
-// edge-on (ObjectFlowOptions::label_frame).
-bool straddlesEpipole(const EpipolarLineField& field, const cv::Mat& mask, const cv::Rect& roi) {
-  const double ex = field.epipole().x();
+// Whether the search's pixels lie on both sides of the vertical through the epipole (de-rotated
+// coordinates): then the camera looks at the object's back or front, and its sides, if any, are
+// seen edge-on (ObjectFlowOptions::label_frame).
+bool straddlesEpipole(const EpipolarSearch& s) {
   bool left = false, right = false;
-  for (int y = roi.y; y < roi.br().y && !(left && right); ++y) {
-    for (int x = roi.x; x < roi.br().x; ++x) {
-      if (!mask.at<uchar>(y, x)) continue;
-      const double u = field.rotated(Eigen::Vector2d(x, y)).x() - ex;
+  for (int y = 0; y < s.roi.height && !(left && right); ++y) {
+    for (int x = 0; x < s.roi.width; ++x) {
+      if (!s.mask.at<uchar>(y, x)) continue;
+      const double u = s.origin.at<cv::Vec2f>(y, x)[0] - s.epipole.x;
       left |= u < 0;
       right |= u > 0;
     }
@@ -314,11 +312,11 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
     }
   };
   const bool scaled = o.scaled_labels && !field.epipoleAtInfinity();
+  EpipolarSearch search = makeEpipolarSearch(field, roi, mask(roi), {0.f}, scaled);
   const bool walls =
-      scaled && o.label_frame != ObjectLabelFrame::kDelta && !straddlesEpipole(field, mask, roi);
+      scaled && o.label_frame != ObjectLabelFrame::kDelta && !straddlesEpipole(search);
   const bool two = walls && o.label_frame == ObjectLabelFrame::kBoth;
   const double min_offset = std::max(1.0, o.wall_min_offset_width * size.width);
-  EpipolarSearch search = makeEpipolarSearch(field, roi, mask(roi), {0.f}, scaled);
   if (walls) r.delta = search.scale.clone();
   float median_g = 0;  // the inliers' median g: its sign says expansion / contraction
   {
@@ -328,8 +326,8 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
       g_fwd.push_back(static_cast<float>(field.disparity(a, b) / (scaled ? field.delta(a) : 1.0)));
       at.push_back(a);
     });
-    setLabels(search, g_fwd, at, walls ? wallNormalisation(field, roi, min_offset) : cv::Mat(), two,
-              o, &r.disparity_min, &r.disparity_max);
+    setLabels(search, g_fwd, at, walls ? wallNormalisation(search, min_offset) : cv::Mat(), two, o,
+              &r.disparity_min, &r.disparity_max);
     median_g = percentile(g_fwd, 0.5);
   }
   // Backward: image 2 -> image 1 over where the object landed, with the reverse geometry.
@@ -346,9 +344,8 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
       at.push_back(b);
     });
     float blo = 0, bhi = 0;
-    setLabels(s2, g_bwd, at,
-              back_scaled && walls ? wallNormalisation(back, roi2, min_offset) : cv::Mat(), two, o,
-              &blo, &bhi);
+    setLabels(s2, g_bwd, at, back_scaled && walls ? wallNormalisation(s2, min_offset) : cv::Mat(),
+              two, o, &blo, &bhi);
     return s2;
   };
   const BidirectionalSgmResult both =
