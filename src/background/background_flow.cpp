@@ -797,8 +797,8 @@ BackgroundFlowResult estimateBackgroundFlow(
     for (int x = 0; x < roi.width; ++x) {
       const float l = both.kept.at<float>(y, x);
       if (!(l >= 0) || !search.mask.at<uchar>(y, x)) continue;
-      // The label's family (EpipolarSearch::disparity's rule): the plain labels have n = 1.
-      const bool plain = two && l >= search.second_from - 0.5f;
+      // The plain family's labels have n = 1.
+      const bool plain = search.inSecondFamily(l);
       const double g =
           std::max(plain ? gOfLabel(plain_steps, std::max(l - search.second_from, 0.f))
                          : gOfLabel(steps, std::min(l, static_cast<float>(steps.size() - 1))) *

@@ -413,12 +413,10 @@ void scoreInt8(const FeatureMap& fa, const FeatureMap& fb, const EpipolarSearch&
 float EpipolarSearch::disparity(int x, int y, float label) const {
   // The label's family [lo, hi]: a sub-pixel label never interpolates across families.
   int lo = 0, hi = labels() - 1;
-  if (twoFamilies()) {
-    if (label >= static_cast<float>(second_from) - 0.5f) {
-      lo = second_from;
-    } else {
-      hi = second_from - 1;
-    }
+  if (inSecondFamily(label)) {
+    lo = second_from;
+  } else if (twoFamilies()) {
+    hi = second_from - 1;
   }
   const float l = std::clamp(label, static_cast<float>(lo), static_cast<float>(hi));
   const int k = std::min(static_cast<int>(l), hi - 1 < lo ? lo : hi - 1);

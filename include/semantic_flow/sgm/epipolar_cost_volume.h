@@ -53,6 +53,10 @@ struct EpipolarSearch {
 
   int labels() const { return static_cast<int>(steps.size()); }
   bool twoFamilies() const { return !second_scale.empty() && second_from > 0; }
+  // Whether a (sub-pixel) label belongs to the second family: it rounds to one of its labels.
+  bool inSecondFamily(float label) const {
+    return twoFamilies() && label >= static_cast<float>(second_from) - 0.5f;
+  }
   // The per-pixel scale of integer label k at roi pixel (x, y).
   float scaleOf(int x, int y, int k) const {
     if (twoFamilies() && k >= second_from) return second_scale.at<float>(y, x);
