@@ -317,7 +317,7 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
       scaled && o.label_frame != ObjectLabelFrame::kDelta && !straddlesEpipole(search);
   const bool two = walls && o.label_frame == ObjectLabelFrame::kBoth;
   const double min_offset = std::max(1.0, o.wall_min_offset_width * size.width);
-  if (walls) r.delta = search.scale.clone();
+  if (walls && !two) r.delta = search.scale.clone();  // kBoth keeps delta as the scale
   float median_g = 0;  // the inliers' median g: its sign says expansion / contraction
   {
     std::vector<float> g_fwd;

@@ -129,8 +129,8 @@ struct ObjectFlowResult {
   // median label expands (the object approaches), -1 otherwise.
   EpipolarSearch search;
   cv::Mat kept_labels;
-  // Roi-sized CV_32F distance to the epipole when search.scale is not that (kWalls), or when
-  // a second label family scales otherwise (kBoth); empty otherwise.
+  // Roi-sized CV_32F distance to the epipole when search.scale is not that (kWalls); empty
+  // otherwise (kBoth: search.scale is delta, its second family scales by second_scale).
   cv::Mat delta;
   double depth_sign = 1.0;
   double seconds = 0;
