@@ -150,6 +150,10 @@ void addPipelineArguments(CliArgs& args) {
               "plane through the object's epipole (walls: a car's side; not for objects across "
               "it), or both label sets for SGM to choose from",
               false, toString(d.object.label_frame))
+      .option("held-out-margin", "F",
+              "objects: the background's F is taken when it explains held-out matches no worse "
+              "than the object's own F, less this share of the matches (0 = no worse)",
+              false, std::to_string(d.object.held_out_margin))
       .option("disparity-margin", "PX",
               "objects' disparity range: the inlier matches' quantiles widened by this many "
               "processing-image pixels on each side",
@@ -228,6 +232,10 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   o.object_planes = twoWayChoice(args, "object-fill", "planes", "epic");
   o.object.label_frame = parseObjectLabelFrame(args.get("object-labels"));
   o.object.disparity_margin_px = static_cast<float>(args.getDouble("disparity-margin"));
+  o.object.held_out_margin = args.getDouble("held-out-margin");
+  if (!(o.object.held_out_margin >= 0 && o.object.held_out_margin <= 1)) {
+    throw Error("--held-out-margin must be in [0, 1]");
+  }
   o.object.disparity_percentile = args.getDouble("disparity-percentile");
   if (!(o.object.disparity_margin_px >= 0) || !(o.object.disparity_percentile >= 0) ||
       !(o.object.disparity_percentile < 0.5)) {

@@ -211,7 +211,8 @@ std::vector<float> disparitySteps(float lo, float hi, int max_labels) {
 
 bool heldOutPrefersBackground(const Eigen::Matrix3d& background_F,
                               const std::vector<cv::Point2f>& p1,
-                              const std::vector<cv::Point2f>& p2, const FundamentalOptions& fo) {
+                              const std::vector<cv::Point2f>& p2, const FundamentalOptions& fo,
+                              double margin) {
   if (p1.size() < 2) return false;
   std::vector<cv::Point2f> fit1, fit2, test1, test2;
   for (size_t i = 0; i < p1.size(); ++i) {
@@ -224,7 +225,10 @@ bool heldOutPrefersBackground(const Eigen::Matrix3d& background_F,
   auto msac = [&](const Eigen::Matrix3d& F) {
     return scoreBackgroundF(F, test1, test2, fo, 1, 0.0).truncated_cost;
   };
-  return msac(background_F) <= msac(half.F);
+  // A match costs at most thr^2 in MSAC: the background's F may lose `margin` of the held-out
+  // matches' worth to the own F.
+  const double thr2 = fo.inlier_threshold_px * fo.inlier_threshold_px;
+  return msac(background_F) <= msac(half.F) + margin * static_cast<double>(test1.size()) * thr2;
 }
 
 ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, const cv::Mat& mask,
@@ -284,7 +288,7 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
                          o.background_min_inlier_ratio);
     bool take = bg.ok() && (!r.fit.ok() || bg.median_sq_error <= r.fit.median_sq_error);
     if (!take && bg.ok() && o.held_out_selection) {
-      take = heldOutPrefersBackground(background_F, p1, p2, o.fundamental);
+      take = heldOutPrefersBackground(background_F, p1, p2, o.fundamental, o.held_out_margin);
       r.held_out_background = take;
     }
     if (take) {

@@ -322,6 +322,41 @@ TEST(ObjectFlow, HeldOutMatchesPreferTheTrueHypothesis) {
   rigidMatches(sf::RigidMotion(Eigen::Matrix3d::Identity(), Eigen::Vector3d(0.8, 0.0, 0.3)),
                fo.min_matches + 4, 0.0, 3, &e, &f);
   EXPECT_TRUE(sf::heldOutPrefersBackground(background_F, e, f, fo));
+  // The pipeline's margin lets the background's F lose a quarter of the held-out matches; under
+  // it the crossing car loses nearly all its inliers (70 % of the matches), so that choice
+  // stands, with 30 % gross outliers costing both hypotheses alike. A margin of one match each
+  // would take any F.
+  const sf::ObjectFlowOptions defaults;
+  EXPECT_FALSE(sf::heldOutPrefersBackground(background_F, c, d, fo, defaults.held_out_margin));
+  EXPECT_TRUE(sf::heldOutPrefersBackground(background_F, a, b, fo, defaults.held_out_margin));
+  EXPECT_TRUE(sf::heldOutPrefersBackground(background_F, c, d, fo, 1.0));
+}
+
+// The background's F is an estimate: a little off on a parked car (here its epipole by ~6 px,
+// 0.32 px on the car), the car's own F fits the held-out matches a little better. With
+// no margin the own F is taken; the pipeline's margin keeps the background's, which is right.
+TEST(ObjectFlow, HeldOutMarginKeepsASlightlyOffBackgroundFForAParkedCar) {
+  Eigen::Matrix3d K;
+  K << 721.5, 0, 609.6, 0, 721.5, 172.9, 0, 0, 1;
+  const sf::RigidMotion ego(sf::rotationY(0.01), Eigen::Vector3d(0.02, 0.0, 1.0));
+  const sf::RigidMotion estimate(sf::rotationY(0.01), Eigen::Vector3d(0.02, 0.008, 1.0));
+  const Eigen::Matrix3d background_F = sf::fundamentalFromMotion(K, estimate);
+  const sf::FundamentalOptions fo;
+  std::vector<cv::Point2f> a, b;
+  rigidMatches(ego, 1200, 0.2, 4, &a, &b);
+  // How far the estimate's lines are off: noise-free points of the car's volume.
+  double off = 0;
+  for (int i = 0; i < 100; ++i) {
+    const Eigen::Vector3d P(-6 + 0.12 * i, 1.0 - 0.02 * i, 10 + 0.15 * i);
+    const Eigen::Vector3d x1 = K * P, x2 = K * ego.apply(P);
+    const Eigen::Vector3d line = background_F * (x1 / x1.z());
+    off += std::abs(line.dot(x2 / x2.z())) / line.head<2>().norm() / 100;
+  }
+  EXPECT_GT(off, 0.2);
+  EXPECT_LT(off, 0.8);
+  EXPECT_FALSE(sf::heldOutPrefersBackground(background_F, a, b, fo, 0.0));
+  EXPECT_TRUE(sf::heldOutPrefersBackground(background_F, a, b, fo,
+                                           sf::ObjectFlowOptions().held_out_margin));
 }
 
 namespace {

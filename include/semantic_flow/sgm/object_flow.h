@@ -98,6 +98,16 @@ struct ObjectFlowOptions {
   // truncated at the RANSAC threshold): the background's F is taken when it explains the
   // held-out matches at least as well (cross-validated model selection).
   bool held_out_selection = true;
+  // ... or worse by at most held_out_margin of the held-out matches, each counted at the MSAC
+  // truncation (thr^2): the background's F has no free parameter left, while the half fit that
+  // the comparison needs still absorbs the consistent wrong matches of a reflective or
+  // texture-less face. 0 = "at least as well". Additive rather than a factor on the score, so
+  // that gross outliers (which cost both hypotheses the same thr^2) cannot shrink the gap: a car
+  // crossing the road loses nearly all its matches under the background's F. Chosen on the
+  // validation scenes (sf_run --scale 0.5, Fl-fg occ, seed 2002 24 pairs / seed 3003 12 pairs):
+  // 0: 23.07 / 30.89, 0.1: 21.53 / 29.28, 0.18: 20.92 / 29.30, 0.25: 20.78 / 28.82,
+  // 0.4: 20.89 / 28.76 (a factor of 2 on the score instead: 20.82 / 28.82).
+  double held_out_margin = 0.25;
   // With calibrated intrinsics (ObjectFlowInputs::intrinsics_known), an object whose 8-point
   // fit failed tries the 5-point essential matrix (estimateEssential) before falling back.
   bool essential_hypothesis = true;
@@ -162,10 +172,12 @@ std::vector<float> disparitySteps(float lo, float hi, int max_labels);
 
 // ObjectFlowOptions::held_out_selection's test: the own F fitted (estimateFundamental with
 // `fo`) on the even-indexed matches, it and background_F scored on the odd-indexed ones by MSAC;
-// true when the background's F scores no worse, or when the half fit fails its checks (the own
-// F was marginal). Exposed for tests.
+// true when the background's score exceeds the own F's by at most `margin` times the number of
+// held-out matches times thr^2 (ObjectFlowOptions::held_out_margin), or when the half fit fails
+// its checks (the own F was marginal). Exposed for tests.
 bool heldOutPrefersBackground(const Eigen::Matrix3d& background_F,
                               const std::vector<cv::Point2f>& p1,
-                              const std::vector<cv::Point2f>& p2, const FundamentalOptions& fo);
+                              const std::vector<cv::Point2f>& p2, const FundamentalOptions& fo,
+                              double margin = 0.0);
 
 }  // namespace semantic_flow
