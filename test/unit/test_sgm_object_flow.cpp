@@ -344,7 +344,7 @@ TEST(ObjectFlow, HeldOutMarginKeepsASlightlyOffBackgroundFForAParkedCar) {
   const sf::FundamentalOptions fo;
   std::vector<cv::Point2f> a, b;
   rigidMatches(ego, 1200, 0.2, 4, &a, &b);
-  // How far the estimate's lines are off: noise-free points of the car's volume.
+  // How far the estimate's lines are off: noise-free points spread over the scene's depths.
   double off = 0;
   for (int i = 0; i < 100; ++i) {
     const Eigen::Vector3d P(-6 + 0.12 * i, 1.0 - 0.02 * i, 10 + 0.15 * i);
