@@ -430,6 +430,22 @@ void collectLineSamples(const cv::Mat& omega, const cv::Mat& delta, const cv::Ma
 
 }  // namespace
 
+cv::Mat nearSideOfDepthEdges(const cv::Mat& omega, int radius_px, double ratio) {
+  if (omega.type() != CV_32FC1) throw Error("nearSideOfDepthEdges: omega must be CV_32F");
+  if (radius_px < 0 || !(ratio >= 1)) {
+    throw Error("nearSideOfDepthEdges: the radius must be >= 0 and the ratio >= 1");
+  }
+  // |omega| (larger = nearer, whichever way the camera moves), missing pixels as +inf so that
+  // they never count as the far side; then the smallest within the radius.
+  constexpr float kMissing = std::numeric_limits<float>::max();
+  cv::Mat near = cv::abs(omega);
+  near.setTo(kMissing, omega != omega);
+  cv::Mat farthest;
+  const int side = 2 * radius_px + 1;
+  cv::erode(near, farthest, cv::getStructuringElement(cv::MORPH_RECT, cv::Size(side, side)));
+  return (near < kMissing) & (near > farthest * ratio);
+}
+
 cv::Mat extrapolateOmega(const cv::Mat& omega, const cv::Mat& delta, const cv::Mat& background,
                          const Eigen::Vector2d& epipole, const ExtrapolationOptions& o,
                          int* filled) {
@@ -826,6 +842,12 @@ BackgroundFlowResult estimateBackgroundFlow(
     r.margin_dropped = cv::countNonZero(near);
     r.omega_sgm.setTo(kNaN, near);
   }
+  if (o.sgm_depth_edge_margin_px > 0 && !foreground.empty() && cv::countNonZero(foreground) > 0) {
+    const cv::Mat edge =
+        nearSideOfDepthEdges(r.omega_sgm, o.sgm_depth_edge_margin_px, o.sgm_depth_edge_ratio);
+    r.depth_edge_dropped = cv::countNonZero(edge);
+    r.omega_sgm.setTo(kNaN, edge);
+  }
   r.flow_sgm = flowFromOmega(field, r.omega_sgm);
   r.seconds.sgm = since(t0);
   std::ostringstream text;
@@ -852,6 +874,9 @@ BackgroundFlowResult estimateBackgroundFlow(
   if (r.margin_dropped > 0) {
     text << ", " << r.margin_dropped << " of them dropped within " << o.sgm_foreground_margin_px
          << " px of the foreground or " << o.sgm_border_margin_px << " px of the border";
+  }
+  if (r.depth_edge_dropped > 0) {
+    text << ", " << r.depth_edge_dropped << " on the near side of depth edges";
   }
   r.status = BackgroundStatus::kOk;
   r.status_text = text.str();

@@ -119,6 +119,11 @@ void addPipelineArguments(CliArgs& args) {
               "background matches within this many processing pixels of the image border are "
               "dropped before the extrapolation (0 = keep them)",
               false, std::to_string(d.background.sgm_border_margin_px))
+      .option("sgm-depth-edge-margin", "PX",
+              "with instance masks, background matches on the near side of a depth edge (|omega| "
+              "over twice that of a match within this many processing pixels) are dropped before "
+              "the extrapolation (0 = keep them)",
+              false, std::to_string(d.background.sgm_depth_edge_margin_px))
       .option("background-labels", "auto|planes|omega|both",
               "background SGM labels: a run of one label is a plane through the epipole (the road, "
               "the facades) or a constant depth (omega, the paper), or both label sets for SGM to "
@@ -218,8 +223,11 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   o.background.planes.superpixel_size = args.getInt("superpixel-size");
   o.background.sgm_foreground_margin_px = args.getInt("sgm-foreground-margin");
   o.background.sgm_border_margin_px = args.getInt("sgm-border-margin");
-  if (o.background.sgm_foreground_margin_px < 0 || o.background.sgm_border_margin_px < 0) {
-    throw Error("--sgm-foreground-margin and --sgm-border-margin must be >= 0");
+  o.background.sgm_depth_edge_margin_px = args.getInt("sgm-depth-edge-margin");
+  if (o.background.sgm_foreground_margin_px < 0 || o.background.sgm_border_margin_px < 0 ||
+      o.background.sgm_depth_edge_margin_px < 0) {
+    throw Error(
+        "--sgm-foreground-margin, --sgm-border-margin and --sgm-depth-edge-margin must be >= 0");
   }
   o.background.label_frame = parseLabelFrame(args.get("background-labels"));
   o.background.extrapolation_samples = args.getInt("extrapolation-samples");

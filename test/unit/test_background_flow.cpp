@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <cmath>
 #include <functional>
+#include <limits>
 #include <random>
 
 #include <opencv2/imgproc.hpp>
@@ -505,7 +506,8 @@ TEST(BackgroundFlow, MatchesNextToTheForegroundOrTheBorderAreDroppedBeforeTheFil
   cv::Mat foreground = cv::Mat::zeros(s.size, CV_8U);
   foreground(cv::Rect(200, 60, 40, 25)).setTo(255);
   sf::BackgroundFlowOptions o;
-  o.sgm_border_margin_px = 0;  // the mask's band alone (the border's: below)
+  o.sgm_border_margin_px = 0;      // the mask's band alone (the border's: below)
+  o.sgm_depth_edge_margin_px = 0;  // its own test below: which matches it sees depends on these
   const auto run = [&](int margin) {
     o.sgm_foreground_margin_px = margin;
     return sf::estimateBackgroundFlow(s.image(false), s.image(true), s.features(false),
@@ -540,6 +542,72 @@ TEST(BackgroundFlow, MatchesNextToTheForegroundOrTheBorderAreDroppedBeforeTheFil
   EXPECT_EQ(cv::countNonZero(matched_edge & border), 0);
   EXPECT_EQ(edge.margin_dropped, cv::countNonZero(matched_keep & border));
   EXPECT_EQ(cv::countNonZero((matched_keep != matched_edge) & ~border), 0);
+}
+
+// In the pipeline: with instance masks the matches nearSideOfDepthEdges flags go, the others
+// stay; without masks nothing goes.
+TEST(BackgroundFlow, MatchesOnTheNearSideOfDepthEdgesAreDroppedWithMasks) {
+  const Street s(forwardDrive());
+  cv::Mat foreground = cv::Mat::zeros(s.size, CV_8U);
+  foreground(cv::Rect(200, 60, 40, 25)).setTo(255);
+  sf::BackgroundFlowOptions o;
+  const auto run = [&](int margin, const cv::Mat& fg) {
+    o.sgm_depth_edge_margin_px = margin;
+    return sf::estimateBackgroundFlow(s.image(false), s.image(true), s.features(false),
+                                      s.features(true), fg, s.K, true, o);
+  };
+  const sf::BackgroundFlowResult keep = run(0, foreground), drop = run(6, foreground);
+  ASSERT_EQ(keep.status, sf::BackgroundStatus::kOk) << keep.status_text;
+  ASSERT_EQ(drop.status, sf::BackgroundStatus::kOk) << drop.status_text;
+  const cv::Mat flagged = sf::nearSideOfDepthEdges(keep.omega_sgm, 6, o.sgm_depth_edge_ratio);
+  const cv::Mat matched_keep = keep.omega_sgm == keep.omega_sgm;
+  const cv::Mat matched_drop = drop.omega_sgm == drop.omega_sgm;
+  EXPECT_GT(cv::countNonZero(flagged), 0);
+  EXPECT_EQ(drop.depth_edge_dropped, cv::countNonZero(flagged));
+  EXPECT_EQ(keep.depth_edge_dropped, 0);
+  EXPECT_EQ(cv::countNonZero(matched_drop != (matched_keep & ~flagged)), 0);
+  const sf::BackgroundFlowResult none = run(6, cv::Mat());
+  ASSERT_EQ(none.status, sf::BackgroundStatus::kOk) << none.status_text;
+  EXPECT_EQ(none.depth_edge_dropped, 0);
+}
+
+// A tree crown (near: omega 0.3) before a facade (far: 0.1), and a hole in the matches. The
+// crown's matched pixels within the radius of the facade's are flagged, the facade's never,
+// nor missing pixels, nor crown pixels whose only far neighbours are missing ones.
+TEST(BackgroundFlow, NearSideOfDepthEdgesFlagsTheNearBandOnly) {
+  cv::Mat omega(20, 30, CV_32F, cv::Scalar(0.1f));
+  omega.colRange(15, 30).setTo(0.3f);
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  omega(cv::Rect(10, 0, 5, 5)).setTo(nan);  // missing facade pixels next to the crown's top
+  omega.at<float>(10, 16) = nan;
+  const cv::Mat flagged = sf::nearSideOfDepthEdges(omega, 2, 2.0);
+  ASSERT_EQ(flagged.type(), CV_8UC1);
+  for (int y = 0; y < omega.rows; ++y) {
+    for (int x = 0; x < omega.cols; ++x) {
+      // A facade pixel with omega 0.1 within 2 px (the square window) and not missing.
+      bool far_near = false;
+      for (int v = std::max(0, y - 2); v <= std::min(omega.rows - 1, y + 2); ++v) {
+        for (int u = std::max(0, x - 2); u <= std::min(omega.cols - 1, x + 2); ++u) {
+          far_near |= omega.at<float>(v, u) == 0.1f;
+        }
+      }
+      const float w = omega.at<float>(y, x);
+      const bool expected = w == 0.3f && far_near;
+      EXPECT_EQ(flagged.at<uchar>(y, x) != 0, expected) << "at (" << x << ", " << y << ")";
+    }
+  }
+  EXPECT_EQ(cv::countNonZero(flagged.colRange(0, 15)), 0);
+  EXPECT_EQ(cv::countNonZero(flagged.colRange(18, 30)), 0);
+  EXPECT_EQ(flagged.at<uchar>(10, 16), 0);
+  EXPECT_EQ(flagged.at<uchar>(0, 15), 0);  // its window's facade pixels are all missing
+  EXPECT_NE(flagged.at<uchar>(10, 15), 0);
+  // Contraction (negative omega) is the same by |omega|; a ratio the edge does not reach flags
+  // nothing.
+  EXPECT_EQ(cv::countNonZero(sf::nearSideOfDepthEdges(-omega, 2, 2.0) != flagged), 0);
+  EXPECT_EQ(cv::countNonZero(sf::nearSideOfDepthEdges(omega, 2, 3.5)), 0);
+  EXPECT_THROW(sf::nearSideOfDepthEdges(cv::Mat(4, 4, CV_64F, cv::Scalar(0)), 2, 2.0), sf::Error);
+  EXPECT_THROW(sf::nearSideOfDepthEdges(omega, -1, 2.0), sf::Error);
+  EXPECT_THROW(sf::nearSideOfDepthEdges(omega, 2, 0.5), sf::Error);
 }
 
 TEST(BackgroundFlow, PureRotationIsDegenerateAndUsesTheHomography) {

@@ -155,6 +155,17 @@ struct BackgroundFlowOptions {
   // into the network's zero padding: 0 / 3 / 6 / 9 / 12 px gave 14.76 / 14.18 / 14.03 / 14.04
   // / 14.20 and 16.87 / 16.65 / 16.55 / 16.69 / 17.20 on the same two validation sets.
   int sgm_border_margin_px = 6;
+  // The same halo at the background's own depth edges (a tree crown before a facade or the
+  // sky): with instance masks, a matched pixel whose |omega| exceeds sgm_depth_edge_ratio times
+  // that of some matched pixel within sgm_depth_edge_margin_px is dropped (it lies on the near
+  // side of a depth edge, where the halo is) and refilled. Without masks the cars are part of the
+  // background and their edges are where the refill is worst (KITTI at half scale 12.08 -> 12.89
+  // % Fl-all), so it is off there. Chosen on the validation scenes (Fl-bg occ as above; base
+  // 11.94 / 14.44): ratio 2 with 3 / 4 / 6 / 8 / 10 px 11.73 / 14.19, 11.76 / 13.98, 11.91 /
+  // 13.74, 12.15 / 13.73, 12.41 / 13.61; at 6 px ratio 1.5 11.98 / 13.71, 2.5 11.91 / 13.89.
+  // 0 px disables it.
+  int sgm_depth_edge_margin_px = 6;
+  double sgm_depth_edge_ratio = 2.0;
   // ---- 4. extrapolation
   int extrapolation_samples = 50;            // the paper: up to 50
   int extrapolation_min_samples = 6;         // fewer: no prediction (the planes fill it)
@@ -229,10 +240,11 @@ struct BackgroundFlowResult {
   BackgroundTimings seconds;
   int sift_matches = 0;  // ratio-test matches on the background
   int background_pixels = 0;
-  int sgm_valid = 0;       // forward SGM labels
-  int lr_kept = 0;         // after the left-right check
-  int margin_dropped = 0;  // matched, then dropped by sgm_foreground / border_margin_px
-  int extrapolated = 0;    // pixels filled by the extrapolation
+  int sgm_valid = 0;           // forward SGM labels
+  int lr_kept = 0;             // after the left-right check
+  int margin_dropped = 0;      // matched, then dropped by sgm_foreground / border_margin_px
+  int depth_edge_dropped = 0;  // matched, then dropped by sgm_depth_edge_margin_px
+  int extrapolated = 0;        // pixels filled by the extrapolation
 };
 
 // Images in which to look for the SIFT matches when the flow is computed on a reduced copy (the
@@ -300,6 +312,12 @@ FlowField flowFromOmega(const EpipolarLineField& field, const cv::Mat& omega);
 // The inverse: omega of a flow field along the lines of `field` (its component along the line;
 // NaN where invalid).
 cv::Mat omegaFromFlow(const EpipolarLineField& field, const FlowField& flow);
+
+// The matched pixels on the near side of a depth edge (BackgroundFlowOptions::
+// sgm_depth_edge_margin_px): CV_8U, 255 where |omega| (CV_32F, NaN = missing) exceeds `ratio`
+// times the smallest |omega| of the matched pixels within `radius_px` (a square window). Throws
+// Error for another type, a negative radius or a ratio below 1.
+cv::Mat nearSideOfDepthEdges(const cv::Mat& omega, int radius_px, double ratio);
 
 struct ExtrapolationOptions {
   int samples = 50;
