@@ -705,12 +705,14 @@ BackgroundFlowResult estimateBackgroundFlow(
     return r;
   }
   r.delta = deltaMap(field, size);
+  // With instance masks the objects are not part of the background: the label frame's `auto`
+  // and the depth-edge margin depend on it.
+  const bool with_masks = !foreground.empty() && cv::countNonZero(foreground) > 0;
   // Labels h with g = h * n(p) (LabelFrame); the search's per-pixel scale delta * n.
   r.label_frame = o.label_frame != BackgroundFlowOptions::LabelFrame::kAuto
                       ? o.label_frame
-                      : (!foreground.empty() && cv::countNonZero(foreground) > 0
-                             ? BackgroundFlowOptions::LabelFrame::kPlanesThroughEpipole
-                             : BackgroundFlowOptions::LabelFrame::kBoth);
+                      : (with_masks ? BackgroundFlowOptions::LabelFrame::kPlanesThroughEpipole
+                                    : BackgroundFlowOptions::LabelFrame::kBoth);
   const cv::Mat norm1 = labelNormalisation(field, size, background, r.label_frame, o);
   std::vector<double> g_fwd, h_fwd;
   for (size_t i = 0; i < p1.size(); ++i) {
@@ -842,7 +844,7 @@ BackgroundFlowResult estimateBackgroundFlow(
     r.margin_dropped = cv::countNonZero(near);
     r.omega_sgm.setTo(kNaN, near);
   }
-  if (o.sgm_depth_edge_margin_px > 0 && !foreground.empty() && cv::countNonZero(foreground) > 0) {
+  if (o.sgm_depth_edge_margin_px > 0 && with_masks) {
     const cv::Mat edge =
         nearSideOfDepthEdges(r.omega_sgm, o.sgm_depth_edge_margin_px, o.sgm_depth_edge_ratio);
     r.depth_edge_dropped = cv::countNonZero(edge);
