@@ -159,6 +159,11 @@ void addPipelineArguments(CliArgs& args) {
               "objects: the background's F is taken when it explains held-out matches no worse "
               "than the object's own F, less this share of the matches (0 = no worse)",
               false, std::to_string(d.object.held_out_margin))
+      .option("object-fallback", "background|matches",
+              "objects whose own F fails and whose matches fail the background F inlier share: "
+              "the background F all the same (background), or the network matches (matches: "
+              "the paper)",
+              false, d.object.background_last_resort ? "background" : "matches")
       .option("disparity-margin", "PX",
               "objects' disparity range: the inlier matches' quantiles widened by this many "
               "processing-image pixels on each side",
@@ -240,6 +245,7 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   o.object_planes = twoWayChoice(args, "object-fill", "planes", "epic");
   o.object.label_frame = parseObjectLabelFrame(args.get("object-labels"));
   o.object.disparity_margin_px = static_cast<float>(args.getDouble("disparity-margin"));
+  o.object.background_last_resort = twoWayChoice(args, "object-fallback", "background", "matches");
   o.object.held_out_margin = args.getDouble("held-out-margin");
   if (!(o.object.held_out_margin >= 0 && o.object.held_out_margin <= 1)) {
     throw Error("--held-out-margin must be in [0, 1]");

@@ -569,6 +569,8 @@ void FlowNodelet::configCb(SemanticFlowConfig& c, uint32_t) {
   o.background.cost.cost_per_score = static_cast<float>(c.cost_units_per_score);
   o.object_planes = twoWayParam(c.object_fill, "object_fill", "planes", "epic");
   o.object.label_frame = parsedParam(c.object_labels, parseObjectLabelFrame, "both");
+  o.object.background_last_resort =
+      twoWayParam(c.object_fallback, "object_fallback", "background", "matches");
   o.object.held_out_margin = c.held_out_margin;
   o.object.fundamental.inlier_threshold_px = c.ransac_threshold_px;
   o.background.fundamental.inlier_threshold_px = c.ransac_threshold_px;

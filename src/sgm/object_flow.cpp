@@ -291,6 +291,13 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
       take = heldOutPrefersBackground(background_F, p1, p2, o.fundamental, o.held_out_margin);
       r.held_out_background = take;
     }
+    // background_last_resort: a BadFit has enough inliers, too small a share of them.
+    if (!take && !r.fit.ok() && o.background_last_resort && bg.status == FitStatus::BadFit) {
+      bg.reason =
+          std::string("own F ") + toString(r.fit.status) + ": " + r.fit.reason + "; " + bg.reason;
+      take = true;
+      r.last_resort_background = true;
+    }
     if (take) {
       r.fit = std::move(bg);
       r.background_F = true;
@@ -298,7 +305,7 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
       r.fit.reason += "; " + bg.reason;
     }
   }
-  if (!r.fit.ok()) {
+  if (!r.fit.ok() && !r.last_resort_background) {
     useNetworkMatches(r, mask, confident,
                       std::string(toString(r.fit.status)) + ": " + r.fit.reason);
     return finish();
@@ -382,9 +389,10 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
   r.status = ObjectFlowStatus::kOk;
   std::ostringstream text;
   text << "ok: " << (r.background_F ? "background " : "") << (r.essential_F ? "essential " : "")
-       << (r.held_out_background ? "(held-out matches) " : "") << "F from " << r.fit.num_inliers
-       << "/" << r.fit.num_matches << " matches, rms " << r.fit.inlier_rms_px << " px; "
-       << search.steps.size()
+       << (r.held_out_background ? "(held-out matches) " : "")
+       << (r.last_resort_background ? "(last resort: " + r.fit.reason + ") " : "") << "F from "
+       << r.fit.num_inliers << "/" << r.fit.num_matches << " matches, rms " << r.fit.inlier_rms_px
+       << " px; " << search.steps.size()
        << (two ? " delta-scaled + wall-normalised"
                : (walls ? " wall-normalised" : (scaled ? " delta-scaled" : "")))
        << " labels [" << r.disparity_min << ", " << r.disparity_max << "] px; kept " << r.lr_kept

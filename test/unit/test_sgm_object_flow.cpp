@@ -274,6 +274,41 @@ TEST(ObjectFlow, BackgroundFNeedsFewerInliersThanAFreeFit) {
   EXPECT_LT(fl, 1.0) << r.status_text;
 }
 
+TEST(ObjectFlow, ABackgroundFShortOfItsInlierShareStillBeatsTheNetworkMatches) {
+  // 85 % gross outliers: neither a free F nor the background's F at its 25 % inlier share passes,
+  // yet the background's lines carry this parked car (background_last_resort); the paper's
+  // fallback (the option off) keeps the matches, most of them wrong.
+  const sf::RigidMotion motion(sf::rotationY(0.01), Eigen::Vector3d(0.05, 0.0, -1.0));
+  const PlaneScene s(motion);
+  const sf::FlowField noisy = s.matches(3, 0.85);
+  const sf::FeatureMap f1 = s.features(false), f2 = s.features(true);
+  sf::ObjectFlowInputs in;
+  in.background_F = sf::fundamentalFromMotion(s.K, motion);
+  const sf::ObjectFlowResult r = sf::estimateObjectFlow(f1, f2, s.mask(), noisy, s.K, 6, {}, in);
+  ASSERT_EQ(r.status, sf::ObjectFlowStatus::kOk) << r.status_text;
+  EXPECT_TRUE(r.background_F);
+  EXPECT_TRUE(r.last_resort_background);
+  EXPECT_EQ(r.fit.status, sf::FitStatus::BadFit) << r.status_text;
+  EXPECT_LT(r.fit.num_inliers, 0.25 * r.fit.num_matches) << r.status_text;
+  EXPECT_NE(r.status_text.find("last resort"), std::string::npos) << r.status_text;
+  double fl = 0, epe = 0, density = 0;
+  score(s, r.flow, &fl, &epe, &density);
+  EXPECT_LT(fl, 1.0) << r.status_text;
+  EXPECT_GT(density, 60.0) << r.status_text;
+  sf::ObjectFlowOptions paper;
+  paper.background_last_resort = false;
+  const sf::ObjectFlowResult fb =
+      sf::estimateObjectFlow(f1, f2, s.mask(), noisy, s.K, 6, paper, in);
+  EXPECT_EQ(fb.status, sf::ObjectFlowStatus::kFallback) << fb.status_text;
+  score(s, fb.flow, &fl, &epe, &density);
+  EXPECT_GT(fl, 50.0) << fb.status_text;
+  // Without enough inliers under the background's F either (a handful of matches): the
+  // fallback stays.
+  const sf::ObjectFlowResult few =
+      sf::estimateObjectFlow(f1, f2, s.mask(), s.matches(25, 0.85), s.K, 6, {}, in);
+  EXPECT_EQ(few.status, sf::ObjectFlowStatus::kFallback) << few.status_text;
+}
+
 namespace {
 
 // n random points 8-30 m ahead seen before and after `motion` (KITTI-like K, 1242 x 375), 0.4 px

@@ -91,6 +91,19 @@ struct ObjectFlowOptions {
   // min_inlier_ratio); measured with sf_object_bench: objects whose own fit failed on bad
   // matches are better served by SGM along the background's lines than by those matches.
   double background_min_inlier_ratio = 0.25;
+  // When the object's own fit failed and the background's F failed only that inlier share (it
+  // has min_background_matches inliers), the object still takes the background's F rather than
+  // falling back to the network's matches (the paper's fallback; false restores it). The
+  // network's matches fail on an object when its flow is beyond their reach: a near car
+  // expanding between the frames, a reflective body, much of it leaving the image. Most such
+  // objects in a street are parked, and SGM along the background's lines, with the
+  // scale-adaptive costs, finds their flow where the matcher's 2D search did not; for a moving
+  // one the lines are wrong, but so are the matches it would fall back to. Measured on the
+  // validation scenes (sf_run --scale 0.5, Fl-fg occ, seed 2002 24 pairs / seed 3003 12 pairs):
+  // fallback 20.79 / 28.82, last resort 19.85 / 24.59 (5 of the 6 objects over 2000 px it
+  // takes are parked; the fallback's pixels had Fl 80-93 %). The test scenes hold one such
+  // object (seed 4242, 12 pairs: 26.82 -> 26.81; the drive 30.49 -> 30.50).
+  bool background_last_resort = true;
   // The object's own F is fitted to the very matches the two hypotheses are compared on, so its
   // 7 free parameters lower its median even for a parked car, whose true F is the background's.
   // With held_out_selection, when the own fit wins that comparison, it is fitted again on every
@@ -121,10 +134,11 @@ struct ObjectFlowResult {
   int instance_id = 0;
   ObjectFlowStatus status = ObjectFlowStatus::kEmpty;
   std::string status_text;
-  EpipolarFit fit;                   // F and its RANSAC statistics (also on fallback)
-  bool background_F = false;         // fit.F is the background's F (see ObjectFlowOptions)
-  bool held_out_background = false;  // ... chosen by the held-out comparison
-  bool essential_F = false;          // fit.F is the 5-point E's (the 8-point fit had failed)
+  EpipolarFit fit;                      // F and its RANSAC statistics (also on fallback)
+  bool background_F = false;            // fit.F is the background's F (see ObjectFlowOptions)
+  bool held_out_background = false;     // ... chosen by the held-out comparison
+  bool last_resort_background = false;  // ... as background_last_resort (its fit.status is not Ok)
+  bool essential_F = false;             // fit.F is the 5-point E's (the 8-point fit had failed)
   Eigen::Vector2d epipole = Eigen::Vector2d::Zero();  // image 2, pixels (if finite)
   bool epipole_at_infinity = false;
   int pixels = 0;             // mask pixels
