@@ -164,6 +164,10 @@ void addPipelineArguments(CliArgs& args) {
               "the background F all the same (background), or the network matches (matches: "
               "the paper)",
               false, d.object.background_last_resort ? "background" : "matches")
+      .option("object-lr-tolerance", "PX",
+              "objects' left-right check: the round trip may miss the pixel by this many "
+              "processing-image pixels",
+              false, std::to_string(d.object.lr_tolerance_px))
       .option("disparity-margin", "PX",
               "objects' disparity range: the inlier matches' quantiles widened by this many "
               "processing-image pixels on each side",
@@ -246,6 +250,8 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   o.object.label_frame = parseObjectLabelFrame(args.get("object-labels"));
   o.object.disparity_margin_px = static_cast<float>(args.getDouble("disparity-margin"));
   o.object.background_last_resort = twoWayChoice(args, "object-fallback", "background", "matches");
+  o.object.lr_tolerance_px = static_cast<float>(args.getDouble("object-lr-tolerance"));
+  if (!(o.object.lr_tolerance_px > 0)) throw Error("--object-lr-tolerance must be > 0");
   o.object.held_out_margin = args.getDouble("held-out-margin");
   if (!(o.object.held_out_margin >= 0 && o.object.held_out_margin <= 1)) {
     throw Error("--held-out-margin must be in [0, 1]");

@@ -571,6 +571,7 @@ void FlowNodelet::configCb(SemanticFlowConfig& c, uint32_t) {
   o.object.label_frame = parsedParam(c.object_labels, parseObjectLabelFrame, "both");
   o.object.background_last_resort =
       twoWayParam(c.object_fallback, "object_fallback", "background", "matches");
+  o.object.lr_tolerance_px = static_cast<float>(c.object_lr_tolerance_px);
   o.object.held_out_margin = c.held_out_margin;
   o.object.fundamental.inlier_threshold_px = c.ransac_threshold_px;
   o.background.fundamental.inlier_threshold_px = c.ransac_threshold_px;

@@ -71,8 +71,12 @@ struct ObjectFlowOptions {
   double wall_min_offset_width = 1.0 / 64;
   double disparity_percentile = 0.05;
   int max_labels = 192;
-  // Left-right check: round-trip tolerance in pixels.
-  float lr_tolerance_px = 1.5f;
+  // Left-right check: round-trip tolerance in pixels. Stricter than the background's 1.5: the
+  // slanted planes fill what it rejects from the object's surviving pixels, and a near miss
+  // that passes pulls its plane. Chosen on the validation scenes (sf_run --scale 0.5, Fl-fg occ,
+  // seed 2002 24 pairs / seed 3003 12 pairs): 3: 20.21 / 25.67, 1.5: 19.85 / 24.59, 1.0: 19.72
+  // / 24.09, 0.8: 19.70 / 24.12, 0.5: 19.89 / 24.48, 0.25: 22.09 / 26.55.
+  float lr_tolerance_px = 1.0f;
   // Backward search region: the forward matches splatted into image 2, dilated by this.
   int backward_dilation_px = 4;
   // The background's F (when the caller passes one) as one more hypothesis: parked cars move
