@@ -19,6 +19,7 @@
 #include "semantic_flow/geometry/epipolar_lines.h"
 #include "semantic_flow/image_conversion.h"
 #include "semantic_flow/interpolation/epic_interpolation.h"
+#include "semantic_flow/interpolation/label_upsampling.h"
 #include "semantic_flow/matcher/census_descriptor.h"
 #include "semantic_flow/matcher/confidence.h"
 
@@ -182,10 +183,11 @@ std::vector<ObjectFlowResult> estimateObjects(const FeatureMap& f1, const Featur
 
 struct FlowPipeline::Frame {
   cv::Size input_size;
-  cv::Mat image;      // BGR at the processing scale
-  cv::Mat input;      // the input in BGR when processing_scale < 1 (the background's SIFT)
-  cv::Mat instances;  // CV_16U at the processing scale (empty = none)
-  Eigen::Matrix3d K;  // at the processing scale
+  cv::Mat image;            // BGR at the processing scale
+  cv::Mat input;            // the input in BGR when processing_scale < 1 (the background's SIFT)
+  cv::Mat instances;        // CV_16U at the processing scale (empty = none)
+  cv::Mat input_instances;  // CV_16U at the input size when processing_scale < 1 (or empty)
+  Eigen::Matrix3d K;        // at the processing scale
   bool intrinsics_known = false;
   FeatureMap features;
   // Features of the copies shrunk by each of options.object_scales, computed with the frame when
@@ -281,6 +283,7 @@ std::shared_ptr<FlowPipeline::Frame> FlowPipeline::makeFrame(const cv::Mat& imag
     cv::Mat ids;
     instances.convertTo(ids, CV_16U);
     cv::resize(ids, f->instances, f->image.size(), 0, 0, cv::INTER_NEAREST);
+    if (f->image.size() != image.size()) f->input_instances = ids;
   }
   f->intrinsics_known = intrinsics_known;
   const Eigen::Matrix3d K_in = intrinsics_known ? K : assumedIntrinsics(image.size());
@@ -565,12 +568,35 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
   cv::patchNaNs(confidence, 0.0);
   if (agg.mode == AggregationMode::kRawScore)
     cv::normalize(confidence, confidence, 0, 1, cv::NORM_MINMAX);
-  if (a.input_size != size) {
+  if (a.input_size != size && options_.upsample_within_labels && !ids.empty() &&
+      !a.input_instances.empty()) {
+    // Each input pixel's label: its object's input-resolution mask, eroded / dilated by the
+    // same amount in input pixels, later objects over earlier ones as at the processing scale.
+    cv::Mat labels = cv::Mat::zeros(a.input_size, CV_16U);
+    const int erosion = static_cast<int>(std::lround(options_.mask_erosion_px / s));
+    for (int id : ids) labels.setTo(id, objectMask(a.input_instances, id, erosion));
+    const LabelUpsampled up = upsampleWithinLabels(flow.flow, source_instance, labels);
+    out.flow.flow = up.flow * (1.0 / s);
+    out.source.create(a.input_size, CV_8U);
+    out.source_instance.create(a.input_size, CV_16U);
+    out.flow.valid.create(a.input_size, CV_8U);
+    for (int y = 0; y < a.input_size.height; ++y) {
+      const cv::Vec2i* from = up.from.ptr<cv::Vec2i>(y);
+      for (int x = 0; x < a.input_size.width; ++x) {
+        const int fx = from[x][0], fy = from[x][1];
+        out.source.at<uchar>(y, x) = source.at<uchar>(fy, fx);
+        out.source_instance.at<uint16_t>(y, x) = source_instance.at<uint16_t>(fy, fx);
+        out.flow.valid.at<uchar>(y, x) = flow.valid.at<uchar>(fy, fx);
+      }
+    }
+  } else if (a.input_size != size) {
     cv::resize(flow.flow, out.flow.flow, a.input_size, 0, 0, cv::INTER_LINEAR);
     out.flow.flow *= 1.0 / s;
     cv::resize(flow.valid, out.flow.valid, a.input_size, 0, 0, cv::INTER_NEAREST);
     cv::resize(source, out.source, a.input_size, 0, 0, cv::INTER_NEAREST);
     cv::resize(source_instance, out.source_instance, a.input_size, 0, 0, cv::INTER_NEAREST);
+  }
+  if (a.input_size != size) {
     cv::resize(confidence, out.confidence, a.input_size, 0, 0, cv::INTER_LINEAR);
     cv::resize(semi_dense.flow, out.objects_semi_dense.flow, a.input_size, 0, 0, cv::INTER_NEAREST);
     out.objects_semi_dense.flow *= 1.0 / s;

@@ -146,6 +146,10 @@ void addPipelineArguments(CliArgs& args) {
       .option("object-min-threshold", "PX",
               "objects' RANSAC threshold at least this many input-image pixels (0 = off)", false,
               std::to_string(d.object_min_threshold_input_px))
+      .option("upsampling", "labels|bilinear",
+              "back to the input size below --scale 1 with masks: each pixel from its own "
+              "object or the background only (labels), or a plain bilinear resize",
+              false, d.upsample_within_labels ? "labels" : "bilinear")
       .option("object-fill", "planes|epic",
               "objects' dense flow: the slanted planes over their SGM vz-ratios, or the EpicFlow "
               "fill of their holes (the paper)",
@@ -247,6 +251,7 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
       twoWayChoice(args, "extrapolation-foreground", "stop", "skip");
   o.object_scales = parseScales(args.get("object-scales"));
   o.object_planes = twoWayChoice(args, "object-fill", "planes", "epic");
+  o.upsample_within_labels = twoWayChoice(args, "upsampling", "labels", "bilinear");
   o.object.label_frame = parseObjectLabelFrame(args.get("object-labels"));
   o.object.disparity_margin_px = static_cast<float>(args.getDouble("disparity-margin"));
   o.object.background_last_resort = twoWayChoice(args, "object-fallback", "background", "matches");

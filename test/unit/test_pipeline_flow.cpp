@@ -61,6 +61,39 @@ TEST(FlowPipeline, BeatsZeroFlowByFarOnASyntheticDrive) {
   EXPECT_EQ(cv::countNonZero((ids != 0) & ~object_stage), 0);
 }
 
+TEST(FlowPipeline, BelowFullScaleEachPixelKeepsItsOwnObjectsFlow) {
+  // At half scale the flow returns to the input size within each input mask
+  // (upsample_within_labels): every pixel's source instance is its own, where a plain bilinear
+  // resize takes the nearest processed pixel's and blends across the masks' edges.
+  const sf::SyntheticPair p = sf::generatePair(5, 0, cv::Size(414, 125));
+  cv::Mat ids;
+  p.instance.convertTo(ids, CV_16U);
+  sf::PipelineOptions o = censusOptions();
+  o.processing_scale = 0.5;
+  const sf::PipelineResult within = sf::FlowPipeline(o).process(toInput(p));
+  o.upsample_within_labels = false;
+  const sf::PipelineResult plain = sf::FlowPipeline(o).process(toInput(p));
+  ASSERT_EQ(within.flow.size(), p.image1.size());
+  EXPECT_EQ(cv::countNonZero(within.flow.valid), p.image1.size().area());
+  const int own = cv::countNonZero(within.source_instance == ids);
+  const int own_plain = cv::countNonZero(plain.source_instance == ids);
+  EXPECT_GT(own, own_plain);
+  EXPECT_GE(own, 0.999 * p.image1.size().area()) << own << " of " << p.image1.size().area();
+  // The same processed flow: away from the masks' edges the two agree.
+  cv::Mat edges;
+  cv::morphologyEx(ids, edges, cv::MORPH_GRADIENT, cv::Mat::ones(7, 7, CV_8U));
+  const cv::Mat inner = edges == 0;
+  cv::Mat diff;
+  cv::absdiff(within.flow.flow, plain.flow.flow, diff);
+  double worst = 0;
+  cv::minMaxLoc(diff.reshape(1), nullptr, &worst, nullptr, nullptr, cv::Mat());
+  EXPECT_GT(worst, 0.0);
+  cv::Mat diff_inner;
+  diff.copyTo(diff_inner, inner);
+  cv::minMaxLoc(diff_inner.reshape(1), nullptr, &worst);
+  EXPECT_LT(worst, 1e-4);
+}
+
 TEST(FlowPipeline, StreamingGivesTheSameFlowAsPairs) {
   const sf::SyntheticPair p = sf::generatePair(6, 0, cv::Size(320, 96));
   sf::FlowPipeline streaming(censusOptions()), pairwise(censusOptions());

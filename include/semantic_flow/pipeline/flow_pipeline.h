@@ -69,6 +69,11 @@ struct PipelineOptions {
   // With processing_scale < 1, the background's SIFT matches (its F and E) come from the input
   // images rather than the reduced ones (SiftSource in background_flow.h).
   bool sift_at_input_resolution = true;
+  // With processing_scale < 1 and instance masks, the flow returns to the input size by
+  // upsampleWithinLabels (interpolation/label_upsampling.h): each input pixel interpolates only
+  // the processed pixels of its own object (its input-resolution mask, after mask_erosion_px
+  // scaled to it) or of the background. false: a plain bilinear resize.
+  bool upsample_within_labels = true;
   InterpolationOptions interpolation;
 };
 
