@@ -69,7 +69,12 @@ struct ObjectFlowOptions {
   // validation sets, and on the test sets 26.32 / 26.06 / 31.94 (Fl-bg unchanged).
   ObjectLabelFrame label_frame = ObjectLabelFrame::kBoth;
   double wall_min_offset_width = 1.0 / 64;
-  double disparity_percentile = 0.05;
+  // The quantile: the objects whose holes the planes fill worst are near ones whose largest
+  // disparities the confident matches barely reach (most of those pixels under-estimated), so
+  // the range keeps nearly all the inliers. sf_run --scale 0.5, Fl-fg occ, seed 2002 24 pairs /
+  // seed 3003 12 pairs: 0: 18.92 / 22.99, 0.01: 18.43 / 23.27, 0.02: 18.24 / 23.15, 0.05:
+  // 18.69 / 23.32, 0.1: 18.34 / 25.13.
+  double disparity_percentile = 0.02;
   int max_labels = 192;
   // Left-right check: round-trip tolerance in pixels. Stricter than the background's 1.5: the
   // slanted planes fill what it rejects from the object's surviving pixels, and a near miss
