@@ -74,15 +74,9 @@ LabelUpsampled upsampleWithinLabels(const cv::Mat& flow_low, const cv::Mat& labe
         wsum += w[k];
         if (best < 0 || w[k] > w[best]) best = k;
       }
-      if (best >= 0 && wsum > 1e-6f) {
-        out[x] = sum / wsum;
-        from[x] = cv::Vec2i(xs[best], ys[best]);
-        ++r.by_label;
-        continue;
-      }
-      // A sample weight of 0 can still carry the label (an exact grid position): take it.
       if (best >= 0) {
-        out[x] = fl[best];
+        // Weights of (nearly) 0 can still carry the label (an exact grid position): take it.
+        out[x] = wsum > 1e-6f ? sum / wsum : fl[best];
         from[x] = cv::Vec2i(xs[best], ys[best]);
         ++r.by_label;
         continue;
