@@ -154,6 +154,54 @@ QuerySet makeQuerySet(int w, int h, int stride, const cv::Mat& mask) {
   return q;
 }
 
+// Calls pixel(x, y) for every queried pixel of a w x h level, in parallel over bands of
+// kBandRows rows and column by column inside a band. Neighbouring pixels hold nearly the same
+// labels, so pixel (x, y + 1) scores label (dx, dy - 1) where (x, y) scored (dx, dy): the same
+// vector of image 2, which the band then reads from L1 once instead of from memory once per row
+// (the refinement levels are bound by those loads; a plain row-by-row loop was ~18 % slower at
+// the finest level, sf_match_bench at 1242x375). Every pixel's list is a function of the
+// previous level only, so the order does not change any result. `pixel` must be callable as
+// pixel(scratch, x, y) with the per-stripe scratch made by make_scratch().
+constexpr int kBandRows = 8;
+
+template <class MakeScratch, class Pixel>
+void forEachPixelBanded(int w, int h, const QuerySet& query, MakeScratch make_scratch,
+                        Pixel pixel) {
+  const int bands = (h + kBandRows - 1) / kBandRows;
+  cv::parallel_for_(
+      cv::Range(0, bands),
+      [&](const cv::Range& range) {
+        auto scratch = make_scratch();
+        for (int band = range.start; band < range.end; ++band) {
+          const int y0 = kBandRows * band;
+          const int y1 = std::min(y0 + kBandRows, h);
+          if (query.all) {
+            for (int x = 0; x < w; ++x) {
+              for (int y = y0; y < y1; ++y) pixel(scratch, x, y);
+            }
+            continue;
+          }
+          // The band's queried columns, merged in column order.
+          size_t next[kBandRows] = {};
+          while (true) {
+            int row = -1, col = 0;
+            for (int y = y0; y < y1; ++y) {
+              const std::vector<int>& c = query.columns[y];
+              const size_t i = next[y - y0];
+              if (i < c.size() && (row < 0 || c[i] < col)) {
+                row = y;
+                col = c[i];
+              }
+            }
+            if (row < 0) break;
+            ++next[row - y0];
+            pixel(scratch, col, row);
+          }
+        }
+      },
+      stripesFor(bands));
+}
+
 // Exhaustive search of the roi pixels in [x0, x0 + len) of roi row `ry` into `out` (roi-sized).
 // Queries are processed in tiles of consecutive pixels of one row: each second-image vector is
 // loaded once per tile and scored against the tile's queries from L1 (cpu-budget.md: banding
@@ -337,29 +385,24 @@ TopKMatches refineFromParent(const Level& lv, const TopKMatches& parent, int k, 
                              bool sorted) {
   TopKMatches out(lv.width(), lv.height(), k, lv.window);
   const SearchWindow& pw = parent.window();
-  cv::parallel_for_(
-      cv::Range(0, lv.height()),
-      [&](const cv::Range& rows) {
-        Scratch s(parent.k() * (2 * radius + 1) * (2 * radius + 1));
-        for (int y = rows.start; y < rows.end; ++y) {
-          const int py = std::min(y / 2, parent.height() - 1);
-          for (int x = 0; x < lv.width(); ++x) {
-            const int px = std::min(x / 2, parent.width() - 1);
-            s.nextPixel();
-            const int n = parent.count(px, py);
-            const int32_t* pl = parent.labels(px, py);
-            for (int i = 0; i < n; ++i) {
-              const int cx = 2 * pw.dx(pl[i]);
-              const int cy = 2 * pw.dy(pl[i]);
-              for (int ey = -radius; ey <= radius; ++ey) {
-                for (int ex = -radius; ex <= radius; ++ex) s.offer(lv, x, y, cx + ex, cy + ey);
-              }
-            }
-            s.store(lv, x, y, out, sorted);
+  forEachPixelBanded(
+      lv.width(), lv.height(), QuerySet(),
+      [&] { return Scratch(parent.k() * (2 * radius + 1) * (2 * radius + 1)); },
+      [&](Scratch& s, int x, int y) {
+        const int py = std::min(y / 2, parent.height() - 1);
+        const int px = std::min(x / 2, parent.width() - 1);
+        s.nextPixel();
+        const int n = parent.count(px, py);
+        const int32_t* pl = parent.labels(px, py);
+        for (int i = 0; i < n; ++i) {
+          const int cx = 2 * pw.dx(pl[i]);
+          const int cy = 2 * pw.dy(pl[i]);
+          for (int ey = -radius; ey <= radius; ++ey) {
+            for (int ex = -radius; ex <= radius; ++ex) s.offer(lv, x, y, cx + ex, cy + ey);
           }
         }
-      },
-      stripesFor(lv.height()));
+        s.store(lv, x, y, out, sorted);
+      });
   return out;
 }
 
@@ -373,46 +416,40 @@ void propagate(const Level& lv, const TopKMatches& in, int samples, uint64_t see
   const int w = in.width();
   const int h = in.height();
   const SearchWindow& win = lv.window;
-  cv::parallel_for_(
-      cv::Range(0, h),
-      [&](const cv::Range& rows) {
-        Scratch s(5 * in.k() + samples);
-        for (int y = rows.start; y < rows.end; ++y) {
-          for (int x = 0; x < w; ++x) {
-            s.nextPixel();
-            const int n = in.count(x, y);
-            const int32_t* own = in.labels(x, y);
-            const float* own_s = in.scores(x, y);
-            for (int i = 0; i < n; ++i) {
-              s.visit(own[i]);
-              s.addScored(own_s[i], own[i]);
-            }
-            const int nx[4] = {x - 1, x + 1, x, x};
-            const int ny[4] = {y, y, y - 1, y + 1};
-            for (int j = 0; j < 4; ++j) {
-              if (nx[j] < 0 || ny[j] < 0 || nx[j] >= w || ny[j] >= h) continue;
-              const int m = in.count(nx[j], ny[j]);
-              const int32_t* nl = in.labels(nx[j], ny[j]);
-              for (int i = 0; i < m; ++i) s.offer(lv, x, y, win.dx(nl[i]), win.dy(nl[i]));
-            }
-            if (n > 0 && samples > 0) {
-              const int bx = win.dx(own[0]);
-              const int by = win.dy(own[0]);
-              uint64_t r = detail::mix64(seed ^ (static_cast<uint64_t>(y) * w + x));
-              for (int i = 0; i < samples; ++i) {
-                const int rx = std::max(1, win.rx >> i);
-                const int ry = std::max(1, win.ry >> i);
-                r = detail::mix64(r);
-                const int dx = bx + static_cast<int>((r & 0xffffffffu) % (2u * rx + 1)) - rx;
-                const int dy = by + static_cast<int>((r >> 32) % (2u * ry + 1)) - ry;
-                s.offer(lv, x, y, dx, dy);
-              }
-            }
-            s.store(lv, x, y, out, sorted);
+  forEachPixelBanded(
+      w, h, QuerySet(), [&] { return Scratch(5 * in.k() + samples); },
+      [&](Scratch& s, int x, int y) {
+        s.nextPixel();
+        const int n = in.count(x, y);
+        const int32_t* own = in.labels(x, y);
+        const float* own_s = in.scores(x, y);
+        for (int i = 0; i < n; ++i) {
+          s.visit(own[i]);
+          s.addScored(own_s[i], own[i]);
+        }
+        const int nx[4] = {x - 1, x + 1, x, x};
+        const int ny[4] = {y, y, y - 1, y + 1};
+        for (int j = 0; j < 4; ++j) {
+          if (nx[j] < 0 || ny[j] < 0 || nx[j] >= w || ny[j] >= h) continue;
+          const int m = in.count(nx[j], ny[j]);
+          const int32_t* nl = in.labels(nx[j], ny[j]);
+          for (int i = 0; i < m; ++i) s.offer(lv, x, y, win.dx(nl[i]), win.dy(nl[i]));
+        }
+        if (n > 0 && samples > 0) {
+          const int bx = win.dx(own[0]);
+          const int by = win.dy(own[0]);
+          uint64_t r = detail::mix64(seed ^ (static_cast<uint64_t>(y) * w + x));
+          for (int i = 0; i < samples; ++i) {
+            const int rx = std::max(1, win.rx >> i);
+            const int ry = std::max(1, win.ry >> i);
+            r = detail::mix64(r);
+            const int dx = bx + static_cast<int>((r & 0xffffffffu) % (2u * rx + 1)) - rx;
+            const int dy = by + static_cast<int>((r >> 32) % (2u * ry + 1)) - ry;
+            s.offer(lv, x, y, dx, dy);
           }
         }
-      },
-      stripesFor(h));
+        s.store(lv, x, y, out, sorted);
+      });
 }
 
 // The finest level from its parent, pixel by pixel (TopKSearchOptions::refine_parents): the
@@ -430,42 +467,31 @@ void refineFinest(const Level& lv, const TopKMatches& parent, const TopKSearchOp
   const auto nearer = [](int v, int p, int n) {
     return std::clamp(v % 2 == 0 ? p - 1 : p + 1, 0, n - 1);
   };
-  cv::parallel_for_(
-      cv::Range(0, lv.height()),
-      [&](const cv::Range& rows) {
-        Scratch s((own_n + 3 * near_n) * side * side);
-        const auto offerParent = [&](int x, int y, int px, int py, int n_max) {
-          const int n = std::min(n_max, parent.count(px, py));
-          const int32_t* pl = parent.labels(px, py);
-          for (int i = 0; i < n; ++i) {
-            const int cx = 2 * pw.dx(pl[i]);
-            const int cy = 2 * pw.dy(pl[i]);
-            for (int ey = -radius; ey <= radius; ++ey) {
-              for (int ex = -radius; ex <= radius; ++ex) s.offer(lv, x, y, cx + ex, cy + ey);
-            }
-          }
-        };
-        const auto pixel = [&](int x, int y) {
-          const int px = std::min(x / 2, pw_w - 1), py = std::min(y / 2, pw_h - 1);
-          s.nextPixel();
-          offerParent(x, y, px, py, own_n);
-          if (near_n > 0) {
-            const int qx = nearer(x, px, pw_w), qy = nearer(y, py, pw_h);
-            if (qx != px) offerParent(x, y, qx, py, near_n);
-            if (qy != py) offerParent(x, y, px, qy, near_n);
-            if (qx != px && qy != py) offerParent(x, y, qx, qy, near_n);
-          }
-          s.store(lv, x, y, out, true);
-        };
-        for (int y = rows.start; y < rows.end; ++y) {
-          if (query.all) {
-            for (int x = 0; x < lv.width(); ++x) pixel(x, y);
-          } else {
-            for (int x : query.columns[y]) pixel(x, y);
-          }
+  const auto offerParent = [&](Scratch& s, int x, int y, int px, int py, int n_max) {
+    const int n = std::min(n_max, parent.count(px, py));
+    const int32_t* pl = parent.labels(px, py);
+    for (int i = 0; i < n; ++i) {
+      const int cx = 2 * pw.dx(pl[i]);
+      const int cy = 2 * pw.dy(pl[i]);
+      for (int ey = -radius; ey <= radius; ++ey) {
+        for (int ex = -radius; ex <= radius; ++ex) s.offer(lv, x, y, cx + ex, cy + ey);
+      }
+    }
+  };
+  forEachPixelBanded(
+      lv.width(), lv.height(), query, [&] { return Scratch((own_n + 3 * near_n) * side * side); },
+      [&](Scratch& s, int x, int y) {
+        const int px = std::min(x / 2, pw_w - 1), py = std::min(y / 2, pw_h - 1);
+        s.nextPixel();
+        offerParent(s, x, y, px, py, own_n);
+        if (near_n > 0) {
+          const int qx = nearer(x, px, pw_w), qy = nearer(y, py, pw_h);
+          if (qx != px) offerParent(s, x, y, qx, py, near_n);
+          if (qy != py) offerParent(s, x, y, px, qy, near_n);
+          if (qx != px && qy != py) offerParent(s, x, y, qx, qy, near_n);
         }
-      },
-      stripesFor(lv.height()));
+        s.store(lv, x, y, out, true);
+      });
 }
 
 }  // namespace
