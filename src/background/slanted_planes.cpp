@@ -10,6 +10,7 @@
 #include <opencv2/ximgproc/slic.hpp>
 
 #include "semantic_flow/error.h"
+#include "semantic_flow/interpolation/row_envelope.h"
 
 namespace semantic_flow {
 namespace {
@@ -510,7 +511,7 @@ SlantedPlaneResult fitSlantedPlanes(const cv::Mat& image, const cv::Mat& omega,
 
 FlowField slantedPlaneFlow(const cv::Mat& image1, const EpipolarSearch& search, const cv::Mat& kept,
                            double depth_sign, const SlantedPlaneOptions& options,
-                           const cv::Mat& delta_roi) {
+                           const cv::Mat& delta_roi, bool row_envelope) {
   const cv::Rect& roi = search.roi;
   if (search.scale.empty() || kept.size() != roi.size() || kept.type() != CV_32F ||
       (roi & cv::Rect(0, 0, image1.cols, image1.rows)) != roi ||
@@ -528,8 +529,9 @@ FlowField slantedPlaneFlow(const cv::Mat& image1, const EpipolarSearch& search, 
       if (std::isfinite(w)) omega.at<float>(y, x) = static_cast<float>(w);
     }
   }
-  const SlantedPlaneResult planes =
+  SlantedPlaneResult planes =
       fitSlantedPlanes(image1(roi), omega, cv::Mat(), delta, search.mask, depth_sign, options);
+  if (row_envelope) raiseRowsToEnvelope(planes.omega, search.mask, depth_sign);
   FlowField out(cv::Mat(image1.size(), CV_32FC2, cv::Scalar(0, 0)),
                 cv::Mat::zeros(image1.size(), CV_8U));
   for (int y = 0; y < roi.height; ++y) {

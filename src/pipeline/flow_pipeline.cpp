@@ -423,8 +423,9 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
     for (size_t i = 0; i < ids.size(); ++i) {
       const ObjectFlowResult& r = results[i];
       if (options_.object_planes && !r.kept_labels.empty() && r.lr_kept >= kMinPlanePixels) {
-        object_planes[i] = slantedPlaneFlow(a.image, r.search, r.kept_labels, r.depth_sign,
-                                            options_.background.planes, r.delta);
+        object_planes[i] =
+            slantedPlaneFlow(a.image, r.search, r.kept_labels, r.depth_sign,
+                             options_.background.planes, r.delta, options_.object_row_envelope);
       }
     }
     out.seconds.objects = since(t);

@@ -195,3 +195,41 @@ TEST(SlantedPlanes, ASearchSmallerThanASuperpixelStillGetsPlanes) {
   EXPECT_LT(cv::norm(out.flow.at<cv::Vec2f>(54, 105) - s.flow(5, 4)), 0.5);
   EXPECT_THROW(sf::slantedPlaneFlow(image, s.search, cv::Mat(3, 3, CV_32F), 1.0), sf::Error);
 }
+
+TEST(SlantedPlanes, AWindowMirroringTheFarStreetTakesTheBodysPlaneWithTheRowEnvelope) {
+  // A rigid face (a van's side) whose window, inside it, matched as a surface ~15 times farther
+  // away: the reflection of the street. The left-right check keeps such consistent matches.
+  const PlanarFaceSearch s(cv::Rect(90, 40, 65, 50));
+  const cv::Rect roi = s.search.roi;
+  const cv::Rect window(25, 12, 26, 20);  // roi coordinates: the body all around it
+  const float far_label = static_cast<float>(0.004 / (1 - 0.004) / s.step);
+  cv::Mat kept(roi.size(), CV_32F);
+  for (int y = 0; y < roi.height; ++y)
+    for (int x = 0; x < roi.width; ++x) kept.at<float>(y, x) = s.label(x, y);
+  kept(window).setTo(far_label);
+  cv::Mat image(s.size, CV_8UC3, cv::Scalar(200, 200, 200));
+  image(window + roi.tl()).setTo(cv::Scalar(40, 50, 60));  // dark glass
+  const auto windowErrors = [&](const sf::FlowField& out) {
+    int bad = 0;
+    for (int y = window.y; y < window.br().y; ++y) {
+      for (int x = window.x; x < window.br().x; ++x) {
+        bad += cv::norm(out.flow.at<cv::Vec2f>(y + roi.y, x + roi.x) - s.flow(x, y)) > 1.0;
+      }
+    }
+    return bad;
+  };
+  const sf::FlowField planes = sf::slantedPlaneFlow(image, s.search, kept, 1.0);
+  const sf::FlowField bridged =
+      sf::slantedPlaneFlow(image, s.search, kept, 1.0, sf::SlantedPlaneOptions(), cv::Mat(), true);
+  EXPECT_GT(windowErrors(planes), window.area() / 2);  // the planes follow the reflection
+  EXPECT_EQ(windowErrors(bridged), 0);
+  // The body keeps its flow.
+  int body_bad = 0;
+  for (int y = 0; y < roi.height; ++y) {
+    for (int x = 0; x < roi.width; ++x) {
+      if (window.contains(cv::Point(x, y))) continue;
+      body_bad += cv::norm(bridged.flow.at<cv::Vec2f>(y + roi.y, x + roi.x) - s.flow(x, y)) > 1.0;
+    }
+  }
+  EXPECT_LT(body_bad, roi.area() / 100);
+}

@@ -114,9 +114,11 @@ SlantedPlaneResult fitSlantedPlanes(const cv::Mat& image, const cv::Mat& omega,
 // valid where the planes gave a finite omega < 1. image1: frame 1 (the features' size). Throws
 // Error when the search has no per-pixel scale or sizes disagree. `delta` (roi-sized CV_32F):
 // the pixels' distance to the epipole when the search's scale is not that distance itself (labels
-// normalised further, ObjectFlowOptions::label_frame); empty = the scale.
+// normalised further, ObjectFlowOptions::label_frame); empty = the scale. `row_envelope`: the
+// planes' omega is raised to its row-wise envelope over the mask before it becomes flow
+// (interpolation/row_envelope.h: a vehicle's windows mirror the far street).
 FlowField slantedPlaneFlow(const cv::Mat& image1, const EpipolarSearch& search, const cv::Mat& kept,
                            double depth_sign, const SlantedPlaneOptions& options = {},
-                           const cv::Mat& delta = cv::Mat());
+                           const cv::Mat& delta = cv::Mat(), bool row_envelope = false);
 
 }  // namespace semantic_flow

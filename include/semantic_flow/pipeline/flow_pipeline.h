@@ -60,6 +60,10 @@ struct PipelineOptions {
   // slanted-plane stage over their mask (slantedPlaneFlow, with background.planes' options)
   // instead of the EpicFlow fill of their holes: a rigid object is piecewise planar too.
   bool object_planes = true;
+  // ... and each row of an object's planes is raised to its envelope (interpolation/
+  // row_envelope.h: a vehicle's horizontal sections are convex, so a window that mirrors the
+  // far street, a valley in its vz-ratios, is bridged by the body on either side).
+  bool object_row_envelope = true;
   // The objects' RANSAC inlier threshold (object.fundamental, in processing pixels) is raised to
   // at least this many pixels of the input images: measured with sf_object_bench, 2 input px is
   // best at both half resolution (1 px there; 2 px there was worse) and full resolution (2 px
