@@ -25,6 +25,25 @@
 
 namespace semantic_flow {
 
+const char* toString(ObjectRowEnvelope e) {
+  switch (e) {
+    case ObjectRowEnvelope::kOff:
+      return "planes";
+    case ObjectRowEnvelope::kBackgroundF:
+      return "static";
+    case ObjectRowEnvelope::kAll:
+      return "all";
+  }
+  return "?";
+}
+
+ObjectRowEnvelope parseObjectRowEnvelope(const std::string& s) {
+  if (s == "planes") return ObjectRowEnvelope::kOff;
+  if (s == "static") return ObjectRowEnvelope::kBackgroundF;
+  if (s == "all") return ObjectRowEnvelope::kAll;
+  throw Error("object rows must be planes, static or all (got '" + s + "')");
+}
+
 namespace {
 // Objects with fewer pixels left after the left-right check get the EpicFlow fill, not planes.
 constexpr int kMinPlanePixels = 50;
@@ -422,10 +441,13 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
                               object_opts, inputs);
     for (size_t i = 0; i < ids.size(); ++i) {
       const ObjectFlowResult& r = results[i];
+      const auto rowEnvelopeFor = [&](const ObjectFlowResult& o) {
+        return options_.object_row_envelope == ObjectRowEnvelope::kAll ||
+               (options_.object_row_envelope == ObjectRowEnvelope::kBackgroundF && o.background_F);
+      };
       if (options_.object_planes && !r.kept_labels.empty() && r.lr_kept >= kMinPlanePixels) {
-        object_planes[i] =
-            slantedPlaneFlow(a.image, r.search, r.kept_labels, r.depth_sign,
-                             options_.background.planes, r.delta, options_.object_row_envelope);
+        object_planes[i] = slantedPlaneFlow(a.image, r.search, r.kept_labels, r.depth_sign,
+                                            options_.background.planes, r.delta, rowEnvelopeFor(r));
       }
     }
     out.seconds.objects = since(t);

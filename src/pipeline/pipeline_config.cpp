@@ -154,11 +154,12 @@ void addPipelineArguments(CliArgs& args) {
               "objects' dense flow: the slanted planes over their SGM vz-ratios, or the EpicFlow "
               "fill of their holes (the paper)",
               false, d.object_planes ? "planes" : "epic")
-      .option("object-rows", "envelope|planes",
+      .option("object-rows", "static|all|planes",
               "with --object-fill planes: each row of an object raised to its envelope (a "
               "vehicle's horizontal sections are convex: a window mirroring the far street is "
-              "bridged), or the planes as they are",
-              false, d.object_row_envelope ? "envelope" : "planes")
+              "bridged) on the objects that take the background's F (static) or on all, or the "
+              "planes as they are",
+              false, toString(d.object_row_envelope))
       .option("object-labels", "delta|walls|both",
               "objects' SGM labels: a run of one label is a constant depth (delta), a vertical "
               "plane through the object's epipole (walls: a car's side; not for objects across "
@@ -256,7 +257,7 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
       twoWayChoice(args, "extrapolation-foreground", "stop", "skip");
   o.object_scales = parseScales(args.get("object-scales"));
   o.object_planes = twoWayChoice(args, "object-fill", "planes", "epic");
-  o.object_row_envelope = twoWayChoice(args, "object-rows", "envelope", "planes");
+  o.object_row_envelope = parseObjectRowEnvelope(args.get("object-rows"));
   o.upsample_within_labels = twoWayChoice(args, "upsampling", "labels", "bilinear");
   o.object.label_frame = parseObjectLabelFrame(args.get("object-labels"));
   o.object.disparity_margin_px = static_cast<float>(args.getDouble("disparity-margin"));

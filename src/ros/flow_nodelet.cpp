@@ -568,7 +568,7 @@ void FlowNodelet::configCb(SemanticFlowConfig& c, uint32_t) {
   o.object.cost.cost_per_score = static_cast<float>(c.cost_units_per_score);
   o.background.cost.cost_per_score = static_cast<float>(c.cost_units_per_score);
   o.object_planes = twoWayParam(c.object_fill, "object_fill", "planes", "epic");
-  o.object_row_envelope = twoWayParam(c.object_rows, "object_rows", "envelope", "planes");
+  o.object_row_envelope = parsedParam(c.object_rows, parseObjectRowEnvelope, "static");
   o.upsample_within_labels = twoWayParam(c.upsampling, "upsampling", "labels", "bilinear");
   o.object.label_frame = parsedParam(c.object_labels, parseObjectLabelFrame, "both");
   o.object.background_last_resort =

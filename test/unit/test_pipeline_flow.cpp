@@ -190,3 +190,12 @@ TEST(FlowPipeline, BadInputIsAClearError) {
   net.model_path = "/nonexistent/model.sfnet";
   EXPECT_THROW(sf::FlowPipeline{net}, sf::Error);
 }
+
+TEST(FlowPipeline, ObjectRowEnvelopeNamesRoundTripAndBadOnesAreRejected) {
+  for (const auto e : {sf::ObjectRowEnvelope::kOff, sf::ObjectRowEnvelope::kBackgroundF,
+                       sf::ObjectRowEnvelope::kAll}) {
+    EXPECT_EQ(sf::parseObjectRowEnvelope(sf::toString(e)), e);
+  }
+  EXPECT_EQ(sf::PipelineOptions().object_row_envelope, sf::ObjectRowEnvelope::kBackgroundF);
+  EXPECT_THROW(sf::parseObjectRowEnvelope("envelope"), sf::Error);
+}

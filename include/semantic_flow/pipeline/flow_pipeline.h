@@ -34,6 +34,15 @@ namespace semantic_flow {
 
 enum class Descriptor { kNetwork, kCensus };
 
+// Which objects get their planes' rows raised to the envelope (interpolation/row_envelope.h).
+enum class ObjectRowEnvelope {
+  kOff,          // "planes": the planes as they are
+  kBackgroundF,  // "static": the objects that move with the background's F
+  kAll,          // "all": every object with planes
+};
+const char* toString(ObjectRowEnvelope e);
+ObjectRowEnvelope parseObjectRowEnvelope(const std::string& s);  // planes|static|all, throws Error
+
 struct PipelineOptions {
   Descriptor descriptor = Descriptor::kNetwork;
   std::string model_path;  // the network's weights (models/*.sfnet); required for kNetwork
@@ -62,8 +71,13 @@ struct PipelineOptions {
   bool object_planes = true;
   // ... and each row of an object's planes is raised to its envelope (interpolation/
   // row_envelope.h: a vehicle's horizontal sections are convex, so a window that mirrors the
-  // far street, a valley in its vz-ratios, is bridged by the body on either side).
-  bool object_row_envelope = true;
+  // far street, a valley in its vz-ratios, is bridged by the body on either side). By default
+  // only on the objects that take the background's F: their lines come from thousands of SIFT
+  // matches, so their vz-ratios have the affine structure the argument needs, and they are the
+  // parked cars whose side windows face the camera. Validation (sf_run --scale 0.5, Fl-fg occ,
+  // seed 2002 24 pairs / seed 3003 12 pairs): off 18.24 / 23.15, all 17.50 / 20.52, static
+  // 16.79 / 20.54 (moving cars on their own F lost 13.9 -> 19.2 % with all).
+  ObjectRowEnvelope object_row_envelope = ObjectRowEnvelope::kBackgroundF;
   // The objects' RANSAC inlier threshold (object.fundamental, in processing pixels) is raised to
   // at least this many pixels of the input images: measured with sf_object_bench, 2 input px is
   // best at both half resolution (1 px there; 2 px there was worse) and full resolution (2 px
