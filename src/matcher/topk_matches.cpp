@@ -154,14 +154,14 @@ QuerySet makeQuerySet(int w, int h, int stride, const cv::Mat& mask) {
   return q;
 }
 
-// Calls pixel(x, y) for every queried pixel of a w x h level, in parallel over bands of
-// kBandRows rows and column by column inside a band. Neighbouring pixels hold nearly the same
-// labels, so pixel (x, y + 1) scores label (dx, dy - 1) where (x, y) scored (dx, dy): the same
-// vector of image 2, which the band then reads from L1 once instead of from memory once per row
-// (the refinement levels are bound by those loads; a plain row-by-row loop was ~18 % slower at
-// the finest level, sf_match_bench at 1242x375). Every pixel's list is a function of the
-// previous level only, so the order does not change any result. `pixel` must be callable as
-// pixel(scratch, x, y) with the per-stripe scratch made by make_scratch().
+// Calls pixel(scratch, x, y) for every queried pixel of a w x h level, in parallel over bands of
+// kBandRows rows and column by column inside a band; `scratch` is the per-stripe working memory
+// that make_scratch() returns. Neighbouring pixels hold nearly the same labels, so pixel
+// (x, y + 1) scores label (dx, dy - 1) where (x, y) scored (dx, dy): the same vector of image 2,
+// which the band then reads from L1 once instead of from memory once per row (the refinement
+// levels are bound by those loads: sf_match_bench at 1242x375, finest level 1.75 / 1.74 s row by
+// row, 1.52 / 1.44 s in bands of 8). Every pixel's list is a function of the previous level
+// only, so the order does not change any result.
 constexpr int kBandRows = 8;
 
 template <class MakeScratch, class Pixel>

@@ -17,10 +17,13 @@
 // Columns are not treated: vertical sections cross the bonnet-cabin crease.
 //
 // Validation (sf_run --scale 0.5, Fl-fg occ; sf_scenes seed 2002 24 pairs / seed 3003 12
-// pairs): without 18.24 / 23.15 %, rows 17.50 / 20.52 %, rows and columns 22.85 / 23.42 %,
-// columns only 19.46 / 23.78 %; the rows with each row's values clipped at their 95 / 90 / 75 %
-// quantile before the hull (fewer single-superpixel spikes bridged) 16.72 / 21.42, 16.66 /
-// 21.52, 16.59 / 22.40 (the near end of a close van is its row's largest values).
+// pairs; every object with planes): without 18.24 / 23.15 %, rows 17.50 / 20.52 %, rows and
+// columns 22.85 / 23.42 %, columns only 19.46 / 23.78 %; the rows with each row's values clipped
+// at their 95 / 90 / 85 / 75 % quantile before the hull (fewer single-superpixel spikes bridged)
+// 16.72 / 21.42, 16.66 / 21.52, 16.91 / 22.16, 16.59 / 22.40 (the near end of a close van is its
+// row's largest values); the first and last 5 px of each run left out (SGM spreads an occluder's
+// flow into the object behind it) 17.24 / 20.52, but the 1242x375 test drive 18.52 -> 23.80.
+// Which objects get it: PipelineOptions::object_row_envelope.
 #include <opencv2/core.hpp>
 
 namespace semantic_flow {
