@@ -380,11 +380,26 @@ class Scratch {
   int n_scored_ = 0, n_pending_ = 0;
 };
 
+// Offers pixel (x, y) of `lv` the refinements 2D + {-radius..radius}^2 of the first n_max labels
+// D of parent pixel (px, py).
+void offerRefinedParent(Scratch& s, const Level& lv, const TopKMatches& parent, int x, int y,
+                        int px, int py, int n_max, int radius) {
+  const SearchWindow& pw = parent.window();
+  const int n = std::min(n_max, parent.count(px, py));
+  const int32_t* pl = parent.labels(px, py);
+  for (int i = 0; i < n; ++i) {
+    const int cx = 2 * pw.dx(pl[i]);
+    const int cy = 2 * pw.dy(pl[i]);
+    for (int ey = -radius; ey <= radius; ++ey) {
+      for (int ex = -radius; ex <= radius; ++ex) s.offer(lv, x, y, cx + ex, cy + ey);
+    }
+  }
+}
+
 // Level l from the parent level l+1: each parent label D becomes 2D + {-r..r}^2.
 TopKMatches refineFromParent(const Level& lv, const TopKMatches& parent, int k, int radius,
                              bool sorted) {
   TopKMatches out(lv.width(), lv.height(), k, lv.window);
-  const SearchWindow& pw = parent.window();
   forEachPixelBanded(
       lv.width(), lv.height(), QuerySet(),
       [&] { return Scratch(parent.k() * (2 * radius + 1) * (2 * radius + 1)); },
@@ -392,15 +407,7 @@ TopKMatches refineFromParent(const Level& lv, const TopKMatches& parent, int k, 
         const int py = std::min(y / 2, parent.height() - 1);
         const int px = std::min(x / 2, parent.width() - 1);
         s.nextPixel();
-        const int n = parent.count(px, py);
-        const int32_t* pl = parent.labels(px, py);
-        for (int i = 0; i < n; ++i) {
-          const int cx = 2 * pw.dx(pl[i]);
-          const int cy = 2 * pw.dy(pl[i]);
-          for (int ey = -radius; ey <= radius; ++ey) {
-            for (int ex = -radius; ex <= radius; ++ex) s.offer(lv, x, y, cx + ex, cy + ey);
-          }
-        }
+        offerRefinedParent(s, lv, parent, x, y, px, py, parent.k(), radius);
         s.store(lv, x, y, out, sorted);
       });
   return out;
@@ -462,21 +469,12 @@ void refineFinest(const Level& lv, const TopKMatches& parent, const TopKSearchOp
   const int own_n = o.refine_parents > 0 ? std::min(o.refine_parents, parent.k()) : parent.k();
   const int near_n = std::min(o.neighbour_parents, parent.k());
   const int side = 2 * radius + 1;
-  const SearchWindow& pw = parent.window();
   const int pw_w = parent.width(), pw_h = parent.height();
   const auto nearer = [](int v, int p, int n) {
     return std::clamp(v % 2 == 0 ? p - 1 : p + 1, 0, n - 1);
   };
   const auto offerParent = [&](Scratch& s, int x, int y, int px, int py, int n_max) {
-    const int n = std::min(n_max, parent.count(px, py));
-    const int32_t* pl = parent.labels(px, py);
-    for (int i = 0; i < n; ++i) {
-      const int cx = 2 * pw.dx(pl[i]);
-      const int cy = 2 * pw.dy(pl[i]);
-      for (int ey = -radius; ey <= radius; ++ey) {
-        for (int ex = -radius; ex <= radius; ++ex) s.offer(lv, x, y, cx + ex, cy + ey);
-      }
-    }
+    offerRefinedParent(s, lv, parent, x, y, px, py, n_max, radius);
   };
   forEachPixelBanded(
       lv.width(), lv.height(), query, [&] { return Scratch((own_n + 3 * near_n) * side * side); },
