@@ -441,13 +441,12 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
                               object_opts, inputs);
     for (size_t i = 0; i < ids.size(); ++i) {
       const ObjectFlowResult& r = results[i];
-      const auto rowEnvelopeFor = [&](const ObjectFlowResult& o) {
-        return options_.object_row_envelope == ObjectRowEnvelope::kAll ||
-               (options_.object_row_envelope == ObjectRowEnvelope::kBackgroundF && o.background_F);
-      };
+      const bool row_envelope =
+          options_.object_row_envelope == ObjectRowEnvelope::kAll ||
+          (options_.object_row_envelope == ObjectRowEnvelope::kBackgroundF && r.background_F);
       if (options_.object_planes && !r.kept_labels.empty() && r.lr_kept >= kMinPlanePixels) {
         object_planes[i] = slantedPlaneFlow(a.image, r.search, r.kept_labels, r.depth_sign,
-                                            options_.background.planes, r.delta, rowEnvelopeFor(r));
+                                            options_.background.planes, r.delta, row_envelope);
       }
     }
     out.seconds.objects = since(t);
