@@ -439,7 +439,9 @@ cv::Mat nearSideOfDepthEdges(const cv::Mat& omega, int radius_px, double ratio) 
   // they never count as the far side; then the smallest within the radius.
   constexpr float kMissing = std::numeric_limits<float>::max();
   cv::Mat near = cv::abs(omega);
-  near.setTo(kMissing, omega != omega);
+  // ~(omega == omega), not omega != omega: OpenCV 4.6's vectorised CMP_NE reports NaN != NaN as
+  // false, so the missing pixels stayed NaN and reached the erosion below.
+  near.setTo(kMissing, ~(omega == omega));
   cv::Mat farthest;
   const int side = 2 * radius_px + 1;
   cv::erode(near, farthest, cv::getStructuringElement(cv::MORPH_RECT, cv::Size(side, side)));

@@ -571,16 +571,30 @@ TEST(BackgroundFlow, MatchesOnTheNearSideOfDepthEdgesAreDroppedWithMasks) {
   EXPECT_EQ(none.depth_edge_dropped, 0);
 }
 
-// A tree crown (near: omega 0.3) before a facade (far: 0.1), and a hole in the matches. The
+// A tree crown (near: omega 0.3) before a facade (far: 0.1), and holes in the matches. The
 // crown's matched pixels within the radius of the facade's are flagged, the facade's never,
-// nor missing pixels, nor crown pixels whose only far neighbours are missing ones.
-TEST(BackgroundFlow, NearSideOfDepthEdgesFlagsTheNearBandOnly) {
-  cv::Mat omega(20, 30, CV_32F, cv::Scalar(0.1f));
-  omega.colRange(15, 30).setTo(0.3f);
+// nor missing pixels, nor crown pixels whose only far neighbours are missing ones. The scene is
+// drawn `shift` columns to the right in an image `width` wide: a wide image puts the holes where
+// OpenCV compares in SIMD registers (its vectorised CMP_NE says NaN != NaN is false, which once
+// let the holes' NaN into the erosion, and a NaN minimum flags nothing).
+namespace {
+cv::Mat crownBeforeFacade(int width, int shift) {
   const float nan = std::numeric_limits<float>::quiet_NaN();
-  omega(cv::Rect(10, 0, 5, 5)).setTo(nan);  // missing facade pixels next to the crown's top
-  omega.at<float>(10, 16) = nan;
-  const cv::Mat flagged = sf::nearSideOfDepthEdges(omega, 2, 2.0);
+  cv::Mat omega(20, width, CV_32F, cv::Scalar(0.1f));
+  omega.colRange(15 + shift, width).setTo(0.3f);
+  omega(cv::Rect(10 + shift, 0, 5, 5)).setTo(nan);  // missing facade pixels next to the crown
+  omega.at<float>(10, 16 + shift) = nan;
+  // Missing pixels on the far side whose windows also hold matched facade pixels: they must not
+  // hide them.
+  omega(cv::Rect(13 + shift, 8, 2, 2)).setTo(nan);
+  omega(cv::Rect(12 + shift, 14, 3, 1)).setTo(nan);
+  // A hole inside the crown, 2 px behind its band: OpenCV's float erosion hands a NaN in the
+  // window on to the output two columns to its left, a band pixel that must stay flagged.
+  omega.at<float>(5, 17 + shift) = nan;
+  return omega;
+}
+
+void expectNearBandFlagged(const cv::Mat& omega, const cv::Mat& flagged) {
   ASSERT_EQ(flagged.type(), CV_8UC1);
   for (int y = 0; y < omega.rows; ++y) {
     for (int x = 0; x < omega.cols; ++x) {
@@ -591,16 +605,23 @@ TEST(BackgroundFlow, NearSideOfDepthEdgesFlagsTheNearBandOnly) {
           far_near |= omega.at<float>(v, u) == 0.1f;
         }
       }
-      const float w = omega.at<float>(y, x);
-      const bool expected = w == 0.3f && far_near;
+      const bool expected = omega.at<float>(y, x) == 0.3f && far_near;
       EXPECT_EQ(flagged.at<uchar>(y, x) != 0, expected) << "at (" << x << ", " << y << ")";
     }
   }
+}
+}  // namespace
+
+TEST(BackgroundFlow, NearSideOfDepthEdgesFlagsTheNearBandOnly) {
+  const cv::Mat omega = crownBeforeFacade(30, 0);
+  const cv::Mat flagged = sf::nearSideOfDepthEdges(omega, 2, 2.0);
+  expectNearBandFlagged(omega, flagged);
   EXPECT_EQ(cv::countNonZero(flagged.colRange(0, 15)), 0);
   EXPECT_EQ(cv::countNonZero(flagged.colRange(18, 30)), 0);
   EXPECT_EQ(flagged.at<uchar>(10, 16), 0);
   EXPECT_EQ(flagged.at<uchar>(0, 15), 0);  // its window's facade pixels are all missing
   EXPECT_NE(flagged.at<uchar>(10, 15), 0);
+  EXPECT_NE(flagged.at<uchar>(9, 15), 0);  // missing pixels beside it, a matched one behind
   // Contraction (negative omega) is the same by |omega|; a ratio the edge does not reach flags
   // nothing.
   EXPECT_EQ(cv::countNonZero(sf::nearSideOfDepthEdges(-omega, 2, 2.0) != flagged), 0);
@@ -608,6 +629,14 @@ TEST(BackgroundFlow, NearSideOfDepthEdgesFlagsTheNearBandOnly) {
   EXPECT_THROW(sf::nearSideOfDepthEdges(cv::Mat(4, 4, CV_64F, cv::Scalar(0)), 2, 2.0), sf::Error);
   EXPECT_THROW(sf::nearSideOfDepthEdges(omega, -1, 2.0), sf::Error);
   EXPECT_THROW(sf::nearSideOfDepthEdges(omega, 2, 0.5), sf::Error);
+}
+
+TEST(BackgroundFlow, NearSideOfDepthEdgesKeepsHolesOutOfTheErosionInWideImages) {
+  for (const int shift : {40, 61, 100}) {
+    SCOPED_TRACE("shift " + std::to_string(shift));
+    const cv::Mat omega = crownBeforeFacade(160, shift);
+    expectNearBandFlagged(omega, sf::nearSideOfDepthEdges(omega, 2, 2.0));
+  }
 }
 
 TEST(BackgroundFlow, PureRotationIsDegenerateAndUsesTheHomography) {

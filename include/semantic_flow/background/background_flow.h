@@ -163,8 +163,11 @@ struct BackgroundFlowOptions {
   // % Fl-all), so it is off there. Chosen on the validation scenes (Fl-bg occ as above; base
   // 11.94 / 14.44): ratio 2 with 3 / 4 / 6 / 8 / 10 px 11.73 / 14.19, 11.76 / 13.98, 11.91 /
   // 13.74, 12.15 / 13.73, 12.41 / 13.61; at 6 px ratio 1.5 11.98 / 13.71, 2.5 11.91 / 13.89.
-  // 0 px disables it.
-  int sgm_depth_edge_margin_px = 6;
+  // Those figures had the missing pixels' NaN reach the erosion (an OpenCV CMP_NE quirk, fixed
+  // in nearSideOfDepthEdges); with them kept out (nineteenth session, base 11.80 / 13.68 at 6
+  // px): 2 / 3 / 4 / 6 / 9 px gave 11.62 / 14.19, 11.61 / 13.99, 11.67 / 13.49, 11.87 / 13.71,
+  // 12.37 / 13.79. 0 px disables it.
+  int sgm_depth_edge_margin_px = 4;
   double sgm_depth_edge_ratio = 2.0;
   // ---- 4. extrapolation
   int extrapolation_samples = 50;            // the paper: up to 50
