@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <cstdlib>
 #include <limits>
 #include <sstream>
 
@@ -429,6 +430,94 @@ void collectLineSamples(const cv::Mat& omega, const cv::Mat& delta, const cv::Ma
 }
 
 }  // namespace
+
+namespace {
+
+void checkGroundInputs(const cv::Mat& omega, const cv::Mat& background, double epipole_y,
+                       double sign, int first_row_offset, const char* who) {
+  if (omega.type() != CV_32FC1 || background.type() != CV_8UC1 ||
+      omega.size() != background.size() || !std::isfinite(epipole_y) ||
+      (sign != 1.0 && sign != -1.0) || first_row_offset < 1) {
+    throw Error(std::string(who) +
+                ": needs CV_32F omega, a CV_8U background of its size, a finite epipole row, "
+                "sign +-1 and a row offset >= 1");
+  }
+}
+
+// First row at least first_row_offset below the epipole's (rows.size() when none).
+int firstGroundRow(double epipole_y, int first_row_offset, int rows) {
+  const double y0 = std::ceil(epipole_y + first_row_offset);
+  return y0 <= 0 ? 0 : static_cast<int>(std::min<double>(y0, rows));
+}
+
+}  // namespace
+
+double groundSlope(const cv::Mat& omega, const cv::Mat& background, double epipole_y, double sign,
+                   int first_row_offset, int min_samples) {
+  checkGroundInputs(omega, background, epipole_y, sign, first_row_offset, "groundSlope");
+  std::vector<double> log_b;
+  for (int y = firstGroundRow(epipole_y, first_row_offset, omega.rows); y < omega.rows; ++y) {
+    const float* w = omega.ptr<float>(y);
+    const uchar* m = background.ptr<uchar>(y);
+    for (int x = 0; x < omega.cols; ++x) {
+      const double b = sign * w[x] / (y - epipole_y);
+      if (m[x] && b > 1e-9 && std::isfinite(b)) log_b.push_back(std::log(b));
+    }
+  }
+  if (static_cast<int>(log_b.size()) < std::max(min_samples, 1)) return 0;
+  const auto range = std::minmax_element(log_b.begin(), log_b.end());
+  constexpr double kBin = 0.02;  // 2 % in b
+  const double lo = *range.first;
+  const int bins = static_cast<int>((*range.second - lo) / kBin) + 1;
+  std::vector<int> count(static_cast<size_t>(bins), 0);
+  for (double v : log_b) ++count[std::min(bins - 1, static_cast<int>((v - lo) / kBin))];
+  // Smoothed over three bins: wide enough for the noise of thousands of samples, narrow enough
+  // that a road and a sidewalk 10 % apart stay two peaks.
+  std::vector<long> smooth(static_cast<size_t>(bins), 0);
+  for (int i = 0; i < bins; ++i) {
+    for (int j = std::max(0, i - 1); j <= std::min(bins - 1, i + 1); ++j) smooth[i] += count[j];
+  }
+  // The ground is the farthest surface: of the peaks, the smallest slope with at least half the
+  // highest one's support (a sidewalk beside the road is a second, ~10 % steeper, peak).
+  const long top = *std::max_element(smooth.begin(), smooth.end());
+  int best = 0;
+  for (int i = 0; i < bins; ++i) {
+    const bool peak =
+        (i == 0 || smooth[i] >= smooth[i - 1]) && (i + 1 == bins || smooth[i] >= smooth[i + 1]);
+    if (peak && 2 * smooth[i] >= top) {
+      best = i;
+      break;
+    }
+  }
+  // The peak's centre: the mean of log b over its three bins.
+  double sum = 0;
+  long n = 0;
+  for (int j = std::max(0, best - 1); j <= std::min(bins - 1, best + 1); ++j) {
+    sum += count[j] * (lo + (j + 0.5) * kBin);
+    n += count[j];
+  }
+  return std::exp(sum / n);
+}
+
+int raiseToGround(cv::Mat& omega, const cv::Mat& background, double epipole_y, double sign,
+                  double slope, double factor, int first_row_offset) {
+  checkGroundInputs(omega, background, epipole_y, sign, first_row_offset, "raiseToGround");
+  if (!(slope >= 0) || !(factor >= 0) || !std::isfinite(slope * factor)) {
+    throw Error("raiseToGround: slope and factor must be finite and >= 0");
+  }
+  int raised = 0;
+  for (int y = firstGroundRow(epipole_y, first_row_offset, omega.rows); y < omega.rows; ++y) {
+    const float bound = static_cast<float>(factor * slope * (y - epipole_y));  // in sign * omega
+    float* w = omega.ptr<float>(y);
+    const uchar* m = background.ptr<uchar>(y);
+    for (int x = 0; x < omega.cols; ++x) {
+      if (!m[x] || !std::isfinite(w[x]) || sign * w[x] >= bound) continue;
+      w[x] = static_cast<float>(sign * bound);
+      ++raised;
+    }
+  }
+  return raised;
+}
 
 cv::Mat nearSideOfDepthEdges(const cv::Mat& omega, int radius_px, double ratio) {
   if (omega.type() != CV_32FC1) throw Error("nearSideOfDepthEdges: omega must be CV_32F");
@@ -916,8 +1005,22 @@ BackgroundFlowResult estimateBackgroundFlow(
   const SlantedPlaneResult planes = fitSlantedPlanes(image1, r.omega_extrapolated, measured,
                                                      r.delta, background, depth_sign, o.planes);
   r.omega_dense = planes.omega.clone();
-  // Planes may leave the label range where they extrapolate; keep omega < 1.
-  cv::min(r.omega_dense, r.omega_max, r.omega_dense);
+  // ---- 6. the ground's bound (see BackgroundFlowOptions::ground_bound_factor)
+  if (o.ground_bound_factor > 0 && with_masks && std::abs(e1.z()) > 1e-12) {
+    const double ey = e1.y() / e1.z();
+    const int offset =
+        std::max(1, static_cast<int>(std::lround(o.ground_horizon_margin * size.height)));
+    if (ey >= 0 && ey < size.height) {
+      r.ground_slope = groundSlope(r.omega_sgm, background, ey, depth_sign, offset);
+      if (r.ground_slope > 0) {
+        r.ground_raised = raiseToGround(r.omega_dense, background, ey, depth_sign, r.ground_slope,
+                                        o.ground_bound_factor, offset);
+      }
+    }
+  }
+  // Planes may leave the label range where they extrapolate; keep omega < 1. (An ordered
+  // compare rather than cv::min, whose vectorised form turns NaN into the bound.)
+  r.omega_dense.setTo(r.omega_max, r.omega_dense > r.omega_max);
   r.omega_dense.setTo(kNaN, background == 0);
   r.superpixels = planes.labels;
   r.plane_stats = planes.stats;
@@ -927,6 +1030,9 @@ BackgroundFlowResult estimateBackgroundFlow(
   t2 << "; planes: " << planes.stats.superpixels << " superpixels, " << planes.stats.coplanar
      << " coplanar / " << planes.stats.hinge << " hinge / " << planes.stats.occlusion
      << " occlusion boundaries";
+  if (r.ground_raised > 0) {
+    t2 << "; ground slope " << r.ground_slope << ", " << r.ground_raised << " pixels raised to it";
+  }
   r.status_text += t2.str();
   return r;
 }

@@ -124,6 +124,11 @@ void addPipelineArguments(CliArgs& args) {
               "over twice that of a match within this many processing pixels) are dropped before "
               "the extrapolation (0 = keep them)",
               false, std::to_string(d.background.sgm_depth_edge_margin_px))
+      .option("ground-bound", "F",
+              "with instance masks, dense background pixels below the horizon are raised to F "
+              "times the vz-ratio of the ground (the farthest surface a ray below the horizon "
+              "can see; 0 = off)",
+              false, std::to_string(d.background.ground_bound_factor))
       .option("background-labels", "auto|planes|omega|both",
               "background SGM labels: a run of one label is a plane through the epipole (the road, "
               "the facades) or a constant depth (omega, the paper), or both label sets for SGM to "
@@ -243,6 +248,10 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   o.background.sgm_foreground_margin_px = args.getInt("sgm-foreground-margin");
   o.background.sgm_border_margin_px = args.getInt("sgm-border-margin");
   o.background.sgm_depth_edge_margin_px = args.getInt("sgm-depth-edge-margin");
+  o.background.ground_bound_factor = args.getDouble("ground-bound");
+  if (!(o.background.ground_bound_factor >= 0 && o.background.ground_bound_factor <= 1)) {
+    throw Error("--ground-bound must be in [0, 1]");
+  }
   if (o.background.sgm_foreground_margin_px < 0 || o.background.sgm_border_margin_px < 0 ||
       o.background.sgm_depth_edge_margin_px < 0) {
     throw Error(

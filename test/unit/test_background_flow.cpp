@@ -912,3 +912,67 @@ TEST(BackgroundFlow, IndependentMatchesChooseBetweenFAndE) {
   const Eigen::Vector3d e = s.K * s.motion.t;
   EXPECT_LT((rt.epipole - e.head<2>() / e.z()).norm(), 6.0) << rt.status_text;
 }
+
+// The ground below the horizon: omega = b (y - e_y) over a road, a sidewalk 10 % steeper over
+// more pixels than the road, a parked-car-sized patch nearer than the road, a texture-less patch
+// matched as far away (omega 0), missing pixels and a masked object. groundSlope finds the
+// road's b (the farthest well-supported surface, not the commonest) within its 2 % bins;
+// raiseToGround lifts what lies under
+// factor * b (y - e_y) -- the far-matched patch -- and leaves the nearer patch, the rows within
+// the horizon margin, the object and the missing pixels alone. Contraction mirrors it.
+TEST(BackgroundFlow, TheGroundBoundsTheBackgroundBelowTheHorizon) {
+  const int w = 120, h = 80;
+  const double ey = 30.5, b = 0.004;
+  cv::Mat omega(h, w, CV_32F, cv::Scalar(std::numeric_limits<float>::quiet_NaN()));
+  for (int y = 31; y < h; ++y) {
+    omega(cv::Rect(0, y, 50, 1)).setTo(static_cast<float>(b * (y - ey)));
+    omega(cv::Rect(50, y, w - 50, 1)).setTo(static_cast<float>(1.1 * b * (y - ey)));
+  }
+  const cv::Rect nearer(10, 50, 20, 15), far(70, 55, 30, 20), object(40, 40, 15, 15);
+  for (int y = nearer.y; y < nearer.br().y; ++y) {
+    omega(cv::Rect(nearer.x, y, nearer.width, 1)).setTo(static_cast<float>(2.5 * b * (y - ey)));
+  }
+  omega(far).setTo(0.f);
+  omega(cv::Rect(0, 70, 8, 4)).setTo(std::numeric_limits<float>::quiet_NaN());
+  cv::Mat background(h, w, CV_8U, cv::Scalar(255));
+  background(object).setTo(0);
+  omega(object).setTo(0.f);
+
+  const double found = sf::groundSlope(omega, background, ey, 1.0, 4);
+  EXPECT_NEAR(found, b, 0.02 * b);
+  EXPECT_EQ(sf::groundSlope(omega, background, ey, 1.0, 4, h * w), 0.0);  // too few samples
+
+  cv::Mat raised = omega.clone();
+  const int n = sf::raiseToGround(raised, background, ey, 1.0, found, 0.9, 4);
+  EXPECT_EQ(n, far.area());
+  for (int y = 0; y < h; ++y) {
+    for (int x = 0; x < w; ++x) {
+      const float before = omega.at<float>(y, x), after = raised.at<float>(y, x);
+      if (far.contains(cv::Point(x, y))) {
+        EXPECT_NEAR(after, 0.9 * found * (y - ey), 1e-6) << "at (" << x << ", " << y << ")";
+      } else if (std::isnan(before)) {
+        EXPECT_TRUE(std::isnan(after)) << "at (" << x << ", " << y << ")";
+      } else {
+        EXPECT_EQ(after, before) << "at (" << x << ", " << y << ")";
+      }
+    }
+  }
+  // Within the margin below the horizon nothing moves.
+  cv::Mat margin = omega.clone();
+  margin(cv::Rect(0, 31, w, 10)).setTo(0.f);
+  cv::Mat margin_raised = margin.clone();
+  sf::raiseToGround(margin_raised, background, ey, 1.0, found, 0.9, 11);
+  EXPECT_EQ(cv::countNonZero(margin_raised.rowRange(31, 41) != margin.rowRange(31, 41)), 0);
+
+  // Contraction: omega = -b (y - e_y); the far patch is raised towards -0.9 b (y - e_y).
+  const cv::Mat neg = -omega;
+  EXPECT_NEAR(sf::groundSlope(neg, background, ey, -1.0, 4), b, 0.02 * b);
+  cv::Mat neg_raised = neg.clone();
+  EXPECT_EQ(sf::raiseToGround(neg_raised, background, ey, -1.0, found, 0.9, 4), far.area());
+  EXPECT_NEAR(neg_raised.at<float>(60, 80), -0.9 * found * (60 - ey), 1e-6);
+
+  EXPECT_THROW(sf::groundSlope(cv::Mat(h, w, CV_64F), background, ey, 1.0, 4), sf::Error);
+  EXPECT_THROW(sf::groundSlope(omega, background, ey, 0.5, 4), sf::Error);
+  EXPECT_THROW(sf::raiseToGround(raised, background, ey, 1.0, found, 0.9, 0), sf::Error);
+  EXPECT_THROW(sf::raiseToGround(raised, background, ey, 1.0, -1.0, 0.9, 4), sf::Error);
+}

@@ -178,6 +178,25 @@ struct BackgroundFlowOptions {
   bool extrapolation_stop_at_foreground = true;  // ExtrapolationOptions::stop_at_foreground
   // ---- 5. slanted planes
   SlantedPlaneOptions planes;
+  // ---- 6. the ground as the farthest surface below the horizon (not in the paper)
+  // A ray below the horizon meets the ground unless something stands in front of it, so no
+  // static point it sees is farther than the ground along it: |omega| >= the ground's |omega|.
+  // With the translation parallel to the ground (a car on a road) the ground's vz-ratio is
+  // b * (y - e_y) below the epipole's row (groundSlope). With instance masks, dense background
+  // pixels more than ground_horizon_margin (a fraction of the image height) below that row are
+  // raised to ground_bound_factor times it (raiseToGround): the texture-less or self-similar
+  // pavement near the car that SGM matched as far away and the left-right check kept (the
+  // sidewalk of validation pair 000015 of seed 2002: truth 59-142 px, estimate -2 to -10 px).
+  // The factor leaves room for a kerb (a sidewalk 15 cm above the road is ~10 % nearer for a
+  // camera 1.65 m up). Without masks it is off: a car driving away is background there and
+  // farther than the ground. Validation (sf_run --scale 0.5, Fl-bg occ, sf_scenes seed 2002 24
+  // pairs / seed 3003 12 pairs; off 11.67 / 13.49): with groundSlope's plain mode, factor 0.75 /
+  // 0.85 / 0.9 / 0.93 / 1.0 gave 11.64 / 13.37, 11.46 / 13.20, 11.45 / 13.16, 11.42 / 13.10,
+  // 11.67 / 13.27; margin 10 px of 188 (0.05) against 4 / 20 px: 11.43 / 13.09, 11.37 / 13.22;
+  // also dropping the matched pixels under the bound before the extrapolation: 11.27 / 13.43
+  // (with 0.85); with its farthest-peak rule at 0.9: 11.42 / 13.16. 0 disables it.
+  double ground_bound_factor = 0.9;
+  double ground_horizon_margin = 0.05;
   // ---- stop early (benchmarking the steps); later outputs stay empty
   bool run_extrapolation = true;
   bool run_slanted_planes = true;
@@ -248,6 +267,8 @@ struct BackgroundFlowResult {
   int margin_dropped = 0;      // matched, then dropped by sgm_foreground / border_margin_px
   int depth_edge_dropped = 0;  // matched, then dropped by sgm_depth_edge_margin_px
   int extrapolated = 0;        // pixels filled by the extrapolation
+  double ground_slope = 0;     // groundSlope's b (0: not estimated, see ground_bound_factor)
+  int ground_raised = 0;       // dense pixels raised to the ground's bound
 };
 
 // Images in which to look for the SIFT matches when the flow is computed on a reduced copy (the
@@ -321,6 +342,24 @@ cv::Mat omegaFromFlow(const EpipolarLineField& field, const FlowField& flow);
 // times the smallest |omega| of the matched pixels within `radius_px` (a square window). Throws
 // Error for another type, a negative radius or a ratio below 1.
 cv::Mat nearSideOfDepthEdges(const cv::Mat& omega, int radius_px, double ratio);
+
+// The slope b of the ground's vz-ratio omega = sign * b * (y - epipole_y) (b > 0; sign = +1 when
+// larger omega is nearer) from the matched pixels of `omega` (CV_32F, NaN = missing) on
+// `background` (CV_8U) at least `first_row_offset` (>= 1) rows below the epipole's row, from the
+// histogram of their sign * omega / (y - epipole_y) in bins of 2 % (smoothed over three): the
+// road is a surface below the horizon with a single slope, while facades, trees and wrong
+// matches spread over many. Of its peaks, the one with the smallest slope and at least half the
+// highest one's support (the farthest surface: a sidewalk beside the road is a second peak ~10 %
+// steeper, sometimes the higher one), located at the mean of its three bins. Returns 0 with
+// fewer than `min_samples` positive samples. Throws Error on bad input.
+double groundSlope(const cv::Mat& omega, const cv::Mat& background, double epipole_y, double sign,
+                   int first_row_offset, int min_samples = 300);
+
+// Raises the finite pixels of `omega` on `background` at least `first_row_offset` rows below the
+// epipole's row to factor * sign * slope * (y - epipole_y) where sign * omega is below it; returns
+// how many it raised. Throws Error on bad input.
+int raiseToGround(cv::Mat& omega, const cv::Mat& background, double epipole_y, double sign,
+                  double slope, double factor, int first_row_offset);
 
 struct ExtrapolationOptions {
   int samples = 50;
