@@ -334,7 +334,9 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
     std::vector<float> g_fwd;
     std::vector<Eigen::Vector2d> at;
     inlier_pairs([&](const Eigen::Vector2d& a, const Eigen::Vector2d& b) {
-      g_fwd.push_back(static_cast<float>(field.disparity(a, b) / (scaled ? field.delta(a) : 1.0)));
+      const double g = field.disparity(a, b) / (scaled ? field.delta(a) : 1.0);
+      if (!std::isfinite(g)) return;  // a match on the epipole: no line, no scale
+      g_fwd.push_back(static_cast<float>(g));
       at.push_back(a);
     });
     setLabels(search, g_fwd, at, walls ? wallNormalisation(search, min_offset) : cv::Mat(), two, o,
@@ -350,8 +352,9 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
     std::vector<float> g_bwd;
     std::vector<Eigen::Vector2d> at;
     inlier_pairs([&](const Eigen::Vector2d& a, const Eigen::Vector2d& b) {
-      g_bwd.push_back(
-          static_cast<float>(back.disparity(b, a) / (back_scaled ? back.delta(b) : 1.0)));
+      const double g = back.disparity(b, a) / (back_scaled ? back.delta(b) : 1.0);
+      if (!std::isfinite(g)) return;  // as above
+      g_bwd.push_back(static_cast<float>(g));
       at.push_back(b);
     });
     float blo = 0, bhi = 0;
