@@ -428,10 +428,6 @@ void collectLineSamples(const cv::Mat& omega, const cv::Mat& delta, const cv::Ma
   }
 }
 
-}  // namespace
-
-namespace {
-
 void checkGroundInputs(const cv::Mat& omega, const cv::Mat& background, double epipole_y,
                        double sign, int first_row_offset, const char* who) {
   if (omega.type() != CV_32FC1 || background.type() != CV_8UC1 ||
@@ -443,7 +439,7 @@ void checkGroundInputs(const cv::Mat& omega, const cv::Mat& background, double e
   }
 }
 
-// First row at least first_row_offset below the epipole's (rows.size() when none).
+// First row at least first_row_offset below the epipole's (`rows` when none is).
 int firstGroundRow(double epipole_y, int first_row_offset, int rows) {
   const double y0 = std::ceil(epipole_y + first_row_offset);
   return y0 <= 0 ? 0 : static_cast<int>(std::min<double>(y0, rows));
