@@ -3,6 +3,9 @@
 #include <algorithm>
 #include <cmath>
 #include <limits>
+#include <vector>
+
+#include <opencv2/imgproc.hpp>
 
 #include "semantic_flow/error.h"
 
@@ -27,6 +30,37 @@ Tap tapAt(int x, double ratio, int size_low) {
 }
 
 }  // namespace
+
+int spreadIntoHoles(FlowField& field) {
+  if (field.flow.empty() || field.flow.type() != CV_32FC2 || field.valid.type() != CV_8UC1 ||
+      field.valid.size() != field.flow.size()) {
+    throw Error("spreadIntoHoles: needs CV_32FC2 flow and a CV_8U valid mask of its size");
+  }
+  const cv::Mat holes = field.valid == 0;
+  const int num_holes = cv::countNonZero(holes);
+  if (num_holes == 0 || num_holes == holes.rows * holes.cols) return 0;
+  // Label mode: each valid (zero) pixel of `holes` gets its own label, each hole the label of
+  // its nearest valid pixel. Labels are numbered from 1 in row-major order of the valid pixels.
+  cv::Mat distance, labels;
+  cv::distanceTransform(holes, distance, labels, cv::DIST_L2, cv::DIST_MASK_5,
+                        cv::DIST_LABEL_PIXEL);
+  std::vector<cv::Vec2f> flow_of_label(1);
+  flow_of_label.reserve(holes.rows * holes.cols - num_holes + 1);
+  for (int y = 0; y < holes.rows; ++y) {
+    const uchar* h = holes.ptr<uchar>(y);
+    const cv::Vec2f* f = field.flow.ptr<cv::Vec2f>(y);
+    for (int x = 0; x < holes.cols; ++x)
+      if (!h[x]) flow_of_label.push_back(f[x]);
+  }
+  for (int y = 0; y < holes.rows; ++y) {
+    const uchar* h = holes.ptr<uchar>(y);
+    const int* l = labels.ptr<int>(y);
+    cv::Vec2f* f = field.flow.ptr<cv::Vec2f>(y);
+    for (int x = 0; x < holes.cols; ++x)
+      if (h[x]) f[x] = flow_of_label.at(l[x]);
+  }
+  return num_holes;
+}
 
 LabelUpsampled upsampleWithinLabels(const cv::Mat& flow_low, const cv::Mat& labels_low,
                                     const cv::Mat& labels_high, int search_radius) {

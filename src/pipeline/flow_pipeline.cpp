@@ -587,9 +587,16 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
     for (int x = 0; x < confidence.cols; ++x)
       if (c[x] != c[x]) c[x] = g[x - x % st];
   }
+  if (agg.mode == AggregationMode::kRawScore) {
+    // Over the pixels that have a score: pixels without one stay NaN here, so they neither set
+    // the range nor take a value in it, and become 0 (no confidence) below.
+    const cv::Mat scored = confidence == confidence;
+    cv::normalize(confidence, confidence, 0, 1, cv::NORM_MINMAX, -1, scored);
+  }
   cv::patchNaNs(confidence, 0.0);
-  if (agg.mode == AggregationMode::kRawScore)
-    cv::normalize(confidence, confidence, 0, 1, cv::NORM_MINMAX);
+  // Holes are left only when the global fill above had too few seeds; they stay marked
+  // invalid, and take their nearest valid flow so the upsampling does not blend them in.
+  if (a.input_size != size) spreadIntoHoles(flow);
   if (a.input_size != size && options_.upsample_within_labels && !ids.empty() &&
       !a.input_instances.empty()) {
     // Each input pixel's label: its object's input-resolution mask, eroded / dilated by the

@@ -90,3 +90,42 @@ TEST(LabelUpsampling, BadInputsThrow) {
   EXPECT_THROW(sf::upsampleWithinLabels(s.flow_low, s.labels_low, labels8), sf::Error);
   EXPECT_THROW(sf::upsampleWithinLabels(s.flow_low, s.labels_low, s.labels_high, -1), sf::Error);
 }
+
+TEST(LabelUpsampling, HolesTakeTheirNearestValidFlowAndStayInvalid) {
+  // Left half (2, 1), right half (-3, 4), a 6x6 hole straddling the seam at x = 20 and one
+  // lone hole pixel: each hole pixel must take its own side's flow, so the bilinear resize
+  // of a valid pixel next to the hole gives exactly its side's flow, never a blend with 0.
+  cv::Mat flow(30, 40, CV_32FC2, cv::Scalar(2, 1));
+  flow(cv::Rect(20, 0, 20, 30)).setTo(cv::Scalar(-3, 4));
+  cv::Mat valid(30, 40, CV_8U, cv::Scalar(255));
+  valid(cv::Rect(17, 10, 6, 6)).setTo(0);
+  valid.at<uchar>(25, 5) = 0;
+  flow.setTo(cv::Scalar(0, 0), valid == 0);
+  sf::FlowField field(flow.clone(), valid.clone());
+  EXPECT_EQ(sf::spreadIntoHoles(field), 37);
+  EXPECT_EQ(cv::countNonZero(field.valid != valid), 0);
+  for (int y = 10; y < 16; ++y) {
+    for (int x = 17; x < 23; ++x) {
+      const cv::Vec2f want = x < 20 ? cv::Vec2f(2, 1) : cv::Vec2f(-3, 4);
+      EXPECT_LT(cv::norm(field.flow.at<cv::Vec2f>(y, x) - want), 1e-6) << x << "," << y;
+    }
+  }
+  EXPECT_LT(cv::norm(field.flow.at<cv::Vec2f>(25, 5) - cv::Vec2f(2, 1)), 1e-6);
+  cv::Mat up;
+  cv::resize(field.flow, up, cv::Size(80, 60), 0, 0, cv::INTER_LINEAR);
+  EXPECT_LT(cv::norm(up.at<cv::Vec2f>(19, 33) - cv::Vec2f(2, 1)), 1e-5);  // beside the hole
+  EXPECT_LT(cv::norm(up.at<cv::Vec2f>(51, 11) - cv::Vec2f(2, 1)), 1e-5);  // beside the pixel
+}
+
+TEST(LabelUpsampling, SpreadingIntoHolesLeavesFullAndEmptyFieldsAndRejectsBadOnes) {
+  cv::Mat flow(8, 8, CV_32FC2, cv::Scalar(1, 1));
+  sf::FlowField full = sf::FlowField::dense(flow.clone());
+  EXPECT_EQ(sf::spreadIntoHoles(full), 0);
+  sf::FlowField none(flow.clone(), cv::Mat::zeros(8, 8, CV_8U));
+  EXPECT_EQ(sf::spreadIntoHoles(none), 0);
+  EXPECT_EQ(cv::countNonZero(none.flow.reshape(1) != 1), 0);
+  sf::FlowField bad(flow.clone(), cv::Mat::zeros(4, 4, CV_8U));
+  EXPECT_THROW(sf::spreadIntoHoles(bad), sf::Error);
+  sf::FlowField empty;
+  EXPECT_THROW(sf::spreadIntoHoles(empty), sf::Error);
+}

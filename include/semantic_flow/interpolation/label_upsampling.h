@@ -10,7 +10,16 @@
 // of the objects' ground-truth pixels at Fl 66 % on the validation scenes.
 #include <opencv2/core.hpp>
 
+#include "semantic_flow/flow_field.h"
+
 namespace semantic_flow {
+
+// Gives every invalid pixel of `field` the flow of its nearest valid pixel (Euclidean,
+// cv::distanceTransform's label mode) and leaves `valid` as it is. Why: both upsamplings below
+// interpolate the 2x2 low-resolution neighbours, so a valid pixel next to a hole would otherwise
+// take in the hole's meaningless value (0 in the pipeline). Returns the number of pixels
+// changed; a field with no valid pixel is left as it is. Throws Error on a type / size mismatch.
+int spreadIntoHoles(FlowField& field);
 
 struct LabelUpsampled {
   cv::Mat flow;  // CV_32FC2 at the output size, in the input's (low-resolution) pixel units
