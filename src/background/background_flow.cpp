@@ -494,19 +494,59 @@ double groundSlope(const cv::Mat& omega, const cv::Mat& background, double epipo
   return std::exp(sum / n);
 }
 
+GroundPlane fitGroundPlane(const cv::Mat& omega, const cv::Mat& background,
+                           const Eigen::Vector2d& epipole, double sign, int first_row_offset,
+                           double slope, double tolerance, int iterations, int min_samples) {
+  checkGroundInputs(omega, background, epipole.y(), sign, first_row_offset, "fitGroundPlane");
+  if (!std::isfinite(epipole.x()) || !(slope > 0) || !std::isfinite(slope) ||
+      !(tolerance > 0) || iterations < 0) {
+    throw Error(
+        "fitGroundPlane: needs a finite epipole, a finite slope > 0, a tolerance > 0 and "
+        "iterations >= 0");
+  }
+  const double ex = epipole.x(), ey = epipole.y();
+  const GroundPlane start = GroundPlane::fromSlope(slope, ey);
+  GroundPlane plane = start;
+  const int y_first = firstGroundRow(ey, first_row_offset, omega.rows);
+  for (int it = 0; it < iterations; ++it) {
+    // Least squares of v = a (x - ex) + b (y - ey) over the pixels in the band.
+    Eigen::Matrix2d A = Eigen::Matrix2d::Zero();
+    Eigen::Vector2d rhs = Eigen::Vector2d::Zero();
+    int n = 0;
+    for (int y = y_first; y < omega.rows; ++y) {
+      const float* w = omega.ptr<float>(y);
+      const uchar* m = background.ptr<uchar>(y);
+      for (int x = 0; x < omega.cols; ++x) {
+        const double model = plane.at(x, y), v = sign * w[x];
+        if (!m[x] || !(model > 0) || !(std::abs(v - model) <= tolerance * model)) continue;
+        const Eigen::Vector2d row(x - ex, y - ey);
+        A += row * row.transpose();
+        rhs += row * v;
+        ++n;
+      }
+    }
+    if (n < std::max(min_samples, 2)) return start;
+    const Eigen::Vector2d q = A.ldlt().solve(rhs);
+    if (!q.allFinite() || !(q(1) > 0)) return start;
+    plane = GroundPlane{q(0), q(1), -q(0) * ex - q(1) * ey};
+  }
+  return plane;
+}
+
 int raiseToGround(cv::Mat& omega, const cv::Mat& background, double epipole_y, double sign,
-                  double slope, double factor, int first_row_offset) {
+                  const GroundPlane& ground, double factor, int first_row_offset) {
   checkGroundInputs(omega, background, epipole_y, sign, first_row_offset, "raiseToGround");
-  if (!(slope >= 0) || !(factor >= 0) || !std::isfinite(slope * factor)) {
-    throw Error("raiseToGround: slope and factor must be finite and >= 0");
+  if (!(factor >= 0) || !std::isfinite(factor) ||
+      !std::isfinite(ground.a + ground.b + ground.c)) {
+    throw Error("raiseToGround: the plane must be finite and the factor finite and >= 0");
   }
   int raised = 0;
   for (int y = firstGroundRow(epipole_y, first_row_offset, omega.rows); y < omega.rows; ++y) {
-    const float bound = static_cast<float>(factor * slope * (y - epipole_y));  // in sign * omega
     float* w = omega.ptr<float>(y);
     const uchar* m = background.ptr<uchar>(y);
     for (int x = 0; x < omega.cols; ++x) {
-      if (!m[x] || !std::isfinite(w[x]) || sign * w[x] >= bound) continue;
+      const float bound = static_cast<float>(factor * ground.at(x, y));  // in sign * omega
+      if (!m[x] || !(bound > 0) || !std::isfinite(w[x]) || sign * w[x] >= bound) continue;
       w[x] = static_cast<float>(sign * bound);
       ++raised;
     }
@@ -1008,7 +1048,11 @@ BackgroundFlowResult estimateBackgroundFlow(
     if (ey >= 0 && ey < size.height) {
       r.ground_slope = groundSlope(r.omega_sgm, background, ey, depth_sign, offset);
       if (r.ground_slope > 0) {
-        r.ground_raised = raiseToGround(r.omega_dense, background, ey, depth_sign, r.ground_slope,
+        r.ground = o.ground_plane_fit
+                       ? fitGroundPlane(r.omega_sgm, background, e1.head<2>() / e1.z(),
+                                        depth_sign, offset, r.ground_slope)
+                       : GroundPlane::fromSlope(r.ground_slope, ey);
+        r.ground_raised = raiseToGround(r.omega_dense, background, ey, depth_sign, r.ground,
                                         o.ground_bound_factor, offset);
       }
     }
@@ -1026,7 +1070,8 @@ BackgroundFlowResult estimateBackgroundFlow(
      << " coplanar / " << planes.stats.hinge << " hinge / " << planes.stats.occlusion
      << " occlusion boundaries";
   if (r.ground_raised > 0) {
-    t2 << "; ground slope " << r.ground_slope << ", " << r.ground_raised << " pixels raised to it";
+    t2 << "; ground slope " << r.ground_slope << ", plane (" << r.ground.a << ", " << r.ground.b
+       << ", " << r.ground.c << "), " << r.ground_raised << " pixels raised to it";
   }
   r.status_text += t2.str();
   return r;

@@ -129,6 +129,11 @@ void addPipelineArguments(CliArgs& args) {
               "times the vz-ratio of the ground (the farthest surface a ray below the horizon "
               "can see; 0 = off)",
               false, std::to_string(d.background.ground_bound_factor))
+      .option("ground-model", "plane|slope",
+              "the ground bound's model: a plane whose horizon is tilted about the epipole, "
+              "refitted to the pavement (the camera's roll), or the slope below the epipole's "
+              "row only",
+              false, d.background.ground_plane_fit ? "plane" : "slope")
       .option("background-labels", "auto|planes|omega|both",
               "background SGM labels: a run of one label is a plane through the epipole (the road, "
               "the facades) or a constant depth (omega, the paper), or both label sets for SGM to "
@@ -257,6 +262,7 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
     throw Error(
         "--sgm-foreground-margin, --sgm-border-margin and --sgm-depth-edge-margin must be >= 0");
   }
+  o.background.ground_plane_fit = twoWayChoice(args, "ground-model", "plane", "slope");
   o.background.label_frame = parseLabelFrame(args.get("background-labels"));
   o.background.extrapolation_samples = args.getInt("extrapolation-samples");
   o.background.extrapolation_model = parseExtrapolationModel(args.get("extrapolation-model"));

@@ -583,6 +583,7 @@ void FlowNodelet::configCb(SemanticFlowConfig& c, uint32_t) {
   o.background.sgm_border_margin_px = c.sgm_border_margin_px;
   o.background.sgm_depth_edge_margin_px = c.sgm_depth_edge_margin_px;
   o.background.ground_bound_factor = c.ground_bound_factor;
+  o.background.ground_plane_fit = c.ground_plane_fit;
   o.background.extrapolation_samples = c.extrapolation_samples;
   o.background.extrapolation_model =
       parsedParam(c.extrapolation_model, parseExtrapolationModel, "proportional");

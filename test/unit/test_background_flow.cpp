@@ -942,8 +942,9 @@ TEST(BackgroundFlow, TheGroundBoundsTheBackgroundBelowTheHorizon) {
   EXPECT_NEAR(found, b, 0.02 * b);
   EXPECT_EQ(sf::groundSlope(omega, background, ey, 1.0, 4, h * w), 0.0);  // too few samples
 
+  const sf::GroundPlane ground = sf::GroundPlane::fromSlope(found, ey);
   cv::Mat raised = omega.clone();
-  const int n = sf::raiseToGround(raised, background, ey, 1.0, found, 0.9, 4);
+  const int n = sf::raiseToGround(raised, background, ey, 1.0, ground, 0.9, 4);
   EXPECT_EQ(n, far.area());
   for (int y = 0; y < h; ++y) {
     for (int x = 0; x < w; ++x) {
@@ -961,18 +962,85 @@ TEST(BackgroundFlow, TheGroundBoundsTheBackgroundBelowTheHorizon) {
   cv::Mat margin = omega.clone();
   margin(cv::Rect(0, 31, w, 10)).setTo(0.f);
   cv::Mat margin_raised = margin.clone();
-  sf::raiseToGround(margin_raised, background, ey, 1.0, found, 0.9, 11);
+  sf::raiseToGround(margin_raised, background, ey, 1.0, ground, 0.9, 11);
   EXPECT_EQ(cv::countNonZero(margin_raised.rowRange(31, 41) != margin.rowRange(31, 41)), 0);
 
   // Contraction: omega = -b (y - e_y); the far patch is raised towards -0.9 b (y - e_y).
   const cv::Mat neg = -omega;
   EXPECT_NEAR(sf::groundSlope(neg, background, ey, -1.0, 4), b, 0.02 * b);
   cv::Mat neg_raised = neg.clone();
-  EXPECT_EQ(sf::raiseToGround(neg_raised, background, ey, -1.0, found, 0.9, 4), far.area());
+  EXPECT_EQ(sf::raiseToGround(neg_raised, background, ey, -1.0, ground, 0.9, 4), far.area());
   EXPECT_NEAR(neg_raised.at<float>(60, 80), -0.9 * found * (60 - ey), 1e-6);
 
   EXPECT_THROW(sf::groundSlope(cv::Mat(h, w, CV_64F), background, ey, 1.0, 4), sf::Error);
   EXPECT_THROW(sf::groundSlope(omega, background, ey, 0.5, 4), sf::Error);
-  EXPECT_THROW(sf::raiseToGround(raised, background, ey, 1.0, found, 0.9, 0), sf::Error);
-  EXPECT_THROW(sf::raiseToGround(raised, background, ey, 1.0, -1.0, 0.9, 4), sf::Error);
+  EXPECT_THROW(sf::raiseToGround(raised, background, ey, 1.0, ground, 0.9, 0), sf::Error);
+  EXPECT_THROW(sf::raiseToGround(raised, background, ey, 1.0, ground, -0.5, 4), sf::Error);
+  const sf::GroundPlane bad{std::numeric_limits<double>::infinity(), b, 0.0};
+  EXPECT_THROW(sf::raiseToGround(raised, background, ey, 1.0, bad, 0.9, 4), sf::Error);
+}
+
+// A camera rolled by 0.02 rad tilts the ground's omega: b (y - e_y) + a (x - e_x) with
+// a = -0.02 b (the road's horizon through the epipole, rising to the right). The slope alone
+// leaves the left side's far-matched pavement ~15 % under the road near the horizon;
+// fitGroundPlane recovers a and b from the histogram's slope, and the bound then lifts the patch
+// onto the tilted road. A sidewalk 10 % steeper on the right, where the tilt lowers the road,
+// starts inside the 4 % band of the slope-only model: it pulls a towards 0, by about a quarter.
+TEST(BackgroundFlow, TheGroundPlaneFollowsTheCamerasRoll) {
+  const int w = 300, h = 100;
+  const Eigen::Vector2d e(140.0, 30.5);
+  const double b = 0.004, a = -0.02 * b;
+  const auto road = [&](int x, int y) { return a * (x - e.x()) + b * (y - e.y()); };
+  const cv::Rect far(5, 40, 30, 15);
+  const auto scene = [&](bool sidewalk) {
+    cv::Mat omega(h, w, CV_32F, cv::Scalar(std::numeric_limits<float>::quiet_NaN()));
+    cv::RNG rng(7);
+    for (int y = 32; y < h; ++y) {
+      for (int x = 0; x < w; ++x) {
+        const double v = sidewalk && x >= 240 ? 1.1 * road(x, y) : road(x, y);
+        omega.at<float>(y, x) = static_cast<float>(v * (1.0 + rng.gaussian(0.005)));
+      }
+    }
+    omega(far).setTo(0.f);
+    return omega;
+  };
+  const cv::Mat background(h, w, CV_8U, cv::Scalar(255));
+  {
+    const cv::Mat omega = scene(false);
+    const double slope = sf::groundSlope(omega, background, e.y(), 1.0, 4);
+    const sf::GroundPlane plane = sf::fitGroundPlane(omega, background, e, 1.0, 4, slope);
+    EXPECT_NEAR(plane.b, b, 0.01 * b);
+    EXPECT_NEAR(plane.a, a, 0.05 * std::abs(a));
+  }
+  const cv::Mat omega = scene(true);
+  const double slope = sf::groundSlope(omega, background, e.y(), 1.0, 4);
+  ASSERT_GT(slope, 0.0);
+  const sf::GroundPlane plane = sf::fitGroundPlane(omega, background, e, 1.0, 4, slope);
+  EXPECT_NEAR(plane.b, b, 0.02 * b);
+  EXPECT_NEAR(plane.a, a, 0.3 * std::abs(a));
+  EXPECT_NEAR(plane.at(e.x(), e.y()), 0.0, 1e-9);  // the horizon passes through the epipole
+  // No rounds: groundSlope's model.
+  const sf::GroundPlane flat = sf::fitGroundPlane(omega, background, e, 1.0, 4, slope, 0.04, 0);
+  EXPECT_EQ(flat.a, 0.0);
+  EXPECT_EQ(flat.b, slope);
+
+  cv::Mat raised = omega.clone();
+  EXPECT_GE(sf::raiseToGround(raised, background, e.y(), 1.0, plane, 1.0, 4), far.area());
+  const cv::Point in_far(10, 45);
+  EXPECT_NEAR(raised.at<float>(in_far), road(in_far.x, in_far.y), 0.03 * road(in_far.x, in_far.y));
+  cv::Mat flat_raised = omega.clone();
+  sf::raiseToGround(flat_raised, background, e.y(), 1.0, flat, 1.0, 4);
+  EXPECT_LT(flat_raised.at<float>(in_far), 0.9 * road(in_far.x, in_far.y));
+
+  // Contraction mirrors it.
+  const sf::GroundPlane neg = sf::fitGroundPlane(-omega, background, e, -1.0, 4, slope);
+  EXPECT_NEAR(neg.a, plane.a, 1e-12);
+  EXPECT_NEAR(neg.b, plane.b, 1e-12);
+  // Too few pixels in the band: the slope-only plane.
+  const sf::GroundPlane few =
+      sf::fitGroundPlane(omega, background, e, 1.0, 4, slope, 0.04, 4, h * w);
+  EXPECT_EQ(few.a, 0.0);
+  EXPECT_THROW(sf::fitGroundPlane(omega, background, e, 1.0, 4, 0.0), sf::Error);
+  EXPECT_THROW(sf::fitGroundPlane(omega, background, Eigen::Vector2d(NAN, 30.0), 1.0, 4, slope),
+               sf::Error);
 }

@@ -194,12 +194,34 @@ struct BackgroundFlowOptions {
   // 0.85 / 0.9 / 0.93 / 1.0 gave 11.64 / 13.37, 11.46 / 13.20, 11.45 / 13.16, 11.42 / 13.10,
   // 11.67 / 13.27; margin 10 px of 188 (0.05) against 4 / 20 px: 11.43 / 13.09, 11.37 / 13.22;
   // also dropping the matched pixels under the bound before the extrapolation: 11.27 / 13.43
-  // (with 0.85); with its farthest-peak rule at 0.9: 11.42 / 13.16. 0 disables it.
-  double ground_bound_factor = 0.9;
+  // (with 0.85); with its farthest-peak rule at 0.9: 11.42 / 13.16, at 0.95 / 1.0 11.37 / 13.06
+  // and 11.41 / 12.99. With ground_plane_fit (below) at 0.95 / 1.0: 11.25 / 13.23 and
+  // 10.93 / 13.22. The factor was < 1 for the error of the slope-only model under the camera's
+  // roll; a sidewalk is nearer than the road, so the bound never lowers it. 0 disables it.
+  double ground_bound_factor = 1.0;
   double ground_horizon_margin = 0.05;
+  // The bound's model: fitGroundPlane's plane with the horizon tilted about the epipole (true),
+  // or groundSlope's slope alone. Validation as above at factor 1.0: the slope 11.41 / 12.99, the
+  // tilted plane 10.93 / 13.22 (band 2.5 / 6 %: 11.10 / 13.10, 10.94 / 13.32; 8 rounds 10.94 /
+  // 13.25), the plane with its horizon's row also free 10.96 / 13.32 (only that row free, no
+  // tilt: 11.41 / 13.37). Against the truth of these scenes the fitted tilt correlates 0.59 with
+  // the camera's roll (rms error 0.0075 over rms roll 0.0075 rad): the gain is on the pairs with
+  // the largest roll (pair 18 of seed 2002: 0.017 rad, fitted 0.020).
+  bool ground_plane_fit = true;
   // ---- stop early (benchmarking the steps); later outputs stay empty
   bool run_extrapolation = true;
   bool run_slanted_planes = true;
+};
+
+// The ground's vz-ratio as a plane in the image: sign * omega = a x + b y + c. A plane's 1 / Z is
+// linear in the pixel coordinates, and so is omega = v_z / Z. groundSlope's model is the case
+// a = 0, c = -b * epipole_y (the translation parallel to the ground, no roll).
+struct GroundPlane {
+  double a = 0, b = 0, c = 0;
+  double at(double x, double y) const { return a * x + b * y + c; }
+  static GroundPlane fromSlope(double slope, double epipole_y) {
+    return GroundPlane{0.0, slope, -slope * epipole_y};
+  }
 };
 
 enum class BackgroundStatus {
@@ -268,6 +290,7 @@ struct BackgroundFlowResult {
   int depth_edge_dropped = 0;  // matched, then dropped by sgm_depth_edge_margin_px
   int extrapolated = 0;        // pixels filled by the extrapolation
   double ground_slope = 0;     // groundSlope's b (0: not estimated, see ground_bound_factor)
+  GroundPlane ground;          // fitGroundPlane's plane from that slope (b = 0: none)
   int ground_raised = 0;       // dense pixels raised to the ground's bound
 };
 
@@ -355,11 +378,27 @@ cv::Mat nearSideOfDepthEdges(const cv::Mat& omega, int radius_px, double ratio);
 double groundSlope(const cv::Mat& omega, const cv::Mat& background, double epipole_y, double sign,
                    int first_row_offset, int min_samples = 300);
 
+// Refines groundSlope's model to a plane with the ground's horizon tilted about the epipole,
+// sign * omega = a (x - e_x) + b (y - e_y): `iterations` rounds of least squares over the matched
+// pixels (as in groundSlope) whose sign * omega lies within `tolerance` (relative) of the current
+// plane. Why: the camera's roll tilts the ground's omega across the image (its horizon is the
+// line through the epipole parallel to the road), and on a wide road the slope alone then leaves
+// one side's pavement beyond the bound's reach. The band (4 %) is narrower than the ~10 % step to
+// a sidewalk, so the plane stays on the surface groundSlope picked. The horizon's offset from the
+// epipole's row (a vertical component of the translation: the car's pitch and bounce) is not
+// fitted: freeing it lowered validation (see BackgroundFlowOptions::ground_plane_fit). Returns
+// the slope-only plane when a round has fewer than `min_samples` pixels or ends with b <= 0.
+// Throws Error on bad input or a slope <= 0.
+GroundPlane fitGroundPlane(const cv::Mat& omega, const cv::Mat& background,
+                           const Eigen::Vector2d& epipole, double sign, int first_row_offset,
+                           double slope, double tolerance = 0.04, int iterations = 4,
+                           int min_samples = 300);
+
 // Raises the finite pixels of `omega` on `background` at least `first_row_offset` rows below the
-// epipole's row to factor * sign * slope * (y - epipole_y) where sign * omega is below it; returns
-// how many it raised. Throws Error on bad input.
+// epipole's row to factor * sign * ground.at(x, y) where sign * omega is below it and the plane is
+// positive; returns how many it raised. Throws Error on bad input.
 int raiseToGround(cv::Mat& omega, const cv::Mat& background, double epipole_y, double sign,
-                  double slope, double factor, int first_row_offset);
+                  const GroundPlane& ground, double factor, int first_row_offset);
 
 struct ExtrapolationOptions {
   int samples = 50;
