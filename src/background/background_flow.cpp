@@ -498,8 +498,8 @@ GroundPlane fitGroundPlane(const cv::Mat& omega, const cv::Mat& background,
                            const Eigen::Vector2d& epipole, double sign, int first_row_offset,
                            double slope, double tolerance, int iterations, int min_samples) {
   checkGroundInputs(omega, background, epipole.y(), sign, first_row_offset, "fitGroundPlane");
-  if (!std::isfinite(epipole.x()) || !(slope > 0) || !std::isfinite(slope) ||
-      !(tolerance > 0) || iterations < 0) {
+  if (!std::isfinite(epipole.x()) || !(slope > 0) || !std::isfinite(slope) || !(tolerance > 0) ||
+      iterations < 0) {
     throw Error(
         "fitGroundPlane: needs a finite epipole, a finite slope > 0, a tolerance > 0 and "
         "iterations >= 0");
@@ -536,8 +536,7 @@ GroundPlane fitGroundPlane(const cv::Mat& omega, const cv::Mat& background,
 int raiseToGround(cv::Mat& omega, const cv::Mat& background, double epipole_y, double sign,
                   const GroundPlane& ground, double factor, int first_row_offset) {
   checkGroundInputs(omega, background, epipole_y, sign, first_row_offset, "raiseToGround");
-  if (!(factor >= 0) || !std::isfinite(factor) ||
-      !std::isfinite(ground.a + ground.b + ground.c)) {
+  if (!(factor >= 0) || !std::isfinite(factor) || !std::isfinite(ground.a + ground.b + ground.c)) {
     throw Error("raiseToGround: the plane must be finite and the factor finite and >= 0");
   }
   int raised = 0;
@@ -1049,8 +1048,8 @@ BackgroundFlowResult estimateBackgroundFlow(
       r.ground_slope = groundSlope(r.omega_sgm, background, ey, depth_sign, offset);
       if (r.ground_slope > 0) {
         r.ground = o.ground_plane_fit
-                       ? fitGroundPlane(r.omega_sgm, background, e1.head<2>() / e1.z(),
-                                        depth_sign, offset, r.ground_slope)
+                       ? fitGroundPlane(r.omega_sgm, background, e1.head<2>() / e1.z(), depth_sign,
+                                        offset, r.ground_slope)
                        : GroundPlane::fromSlope(r.ground_slope, ey);
         r.ground_raised = raiseToGround(r.omega_dense, background, ey, depth_sign, r.ground,
                                         o.ground_bound_factor, offset);
