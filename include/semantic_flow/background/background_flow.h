@@ -196,17 +196,18 @@ struct BackgroundFlowOptions {
   // also dropping the matched pixels under the bound before the extrapolation: 11.27 / 13.43
   // (with 0.85); with its farthest-peak rule at 0.9: 11.42 / 13.16, at 0.95 / 1.0 11.37 / 13.06
   // and 11.41 / 12.99. With ground_plane_fit (below) at 0.95 / 1.0: 11.25 / 13.23 and
-  // 10.93 / 13.22. The factor was < 1 for the error of the slope-only model under the camera's
+  // 10.93 / 13.21. The factor was < 1 for the error of the slope-only model under the camera's
   // roll; a sidewalk is nearer than the road, so the bound never lowers it. 0 disables it.
   double ground_bound_factor = 1.0;
   double ground_horizon_margin = 0.05;
   // The bound's model: fitGroundPlane's plane with the horizon tilted about the epipole (true),
   // or groundSlope's slope alone. Validation as above at factor 1.0: the slope 11.41 / 12.99, the
-  // tilted plane 10.93 / 13.22 (band 2.5 / 6 %: 11.10 / 13.10, 10.94 / 13.32; 8 rounds 10.94 /
-  // 13.25), the plane with its horizon's row also free 10.96 / 13.32 (only that row free, no
-  // tilt: 11.41 / 13.37). Against the truth of these scenes the fitted tilt correlates 0.59 with
-  // the camera's roll (rms error 0.0075 over rms roll 0.0075 rad): the gain is on the pairs with
-  // the largest roll (pair 18 of seed 2002: 0.017 rad, fitted 0.020).
+  // tilted plane 10.93 / 13.21. The sweep's variants tilted the plane about the centre column
+  // instead of the epipole (10.93 / 13.22 there): band 2.5 / 6 % 11.10 / 13.10 and 10.94 /
+  // 13.32, 8 rounds 10.94 / 13.25, the horizon's row also free 10.96 / 13.32, only that row free
+  // (no tilt) 11.41 / 13.37. Against the truth of these scenes the fitted tilt correlates 0.59
+  // with the camera's roll (rms error 0.0075 over rms roll 0.0075 rad): the gain is on the pairs
+  // with the largest roll (pair 18 of seed 2002: 0.017 rad, fitted 0.020).
   bool ground_plane_fit = true;
   // ---- stop early (benchmarking the steps); later outputs stay empty
   bool run_extrapolation = true;
