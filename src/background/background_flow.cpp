@@ -1040,17 +1040,17 @@ BackgroundFlowResult estimateBackgroundFlow(
                                                      r.delta, background, depth_sign, o.planes);
   r.omega_dense = planes.omega.clone();
   // ---- 6. the ground's bound (see BackgroundFlowOptions::ground_bound_factor)
-  if (o.ground_bound_factor > 0 && with_masks && std::abs(e1.z()) > 1e-12) {
-    const double ey = e1.y() / e1.z();
+  // Only where epipole1 is image 1's own epipole (not its fallback, image 2's).
+  if (o.ground_bound_factor > 0 && with_masks && e1.z() > 1e-12) {
+    const double ey = epipole1.y();
     const int offset =
         std::max(1, static_cast<int>(std::lround(o.ground_horizon_margin * size.height)));
     if (ey >= 0 && ey < size.height) {
       r.ground_slope = groundSlope(r.omega_sgm, background, ey, depth_sign, offset);
       if (r.ground_slope > 0) {
-        r.ground = o.ground_plane_fit
-                       ? fitGroundPlane(r.omega_sgm, background, e1.head<2>() / e1.z(), depth_sign,
-                                        offset, r.ground_slope)
-                       : GroundPlane::fromSlope(r.ground_slope, ey);
+        r.ground = o.ground_plane_fit ? fitGroundPlane(r.omega_sgm, background, epipole1,
+                                                       depth_sign, offset, r.ground_slope)
+                                      : GroundPlane::fromSlope(r.ground_slope, ey);
         r.ground_raised = raiseToGround(r.omega_dense, background, ey, depth_sign, r.ground,
                                         o.ground_bound_factor, offset);
       }
