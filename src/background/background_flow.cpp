@@ -253,6 +253,9 @@ BackgroundGeometry estimateBackgroundGeometry(const cv::Mat& image1, const cv::M
   if (!foreground.empty() && (foreground.size() != image1.size() || foreground.type() != CV_8UC1)) {
     throw Error("estimateBackgroundGeometry: foreground must be an image-sized CV_8U mask");
   }
+  if (!(o.sift_min_threshold_px >= 0) || !std::isfinite(o.sift_min_threshold_px)) {
+    throw Error("estimateBackgroundGeometry: sift_min_threshold_px must be finite and >= 0");
+  }
   const bool hires = sift_source && !sift_source->image1.empty();
   if (hires && (sift_source->image2.size() != sift_source->image1.size() ||
                 sift_source->image1.cols < image1.cols || sift_source->image1.rows < image1.rows)) {
@@ -302,6 +305,8 @@ BackgroundGeometry estimateBackgroundGeometry(const cv::Mat& image1, const cv::M
     fo.homography_threshold_px /= std::max(fx, fy);
     fo.essential_refine_scale_px /= std::max(fx, fy);
   }
+  fo.inlier_threshold_px =
+      std::max(fo.inlier_threshold_px, o.sift_min_threshold_px / std::max(fx, fy));
   g.fit = estimateFundamental(g.p1, g.p2, fo, prior_F);
   if (intrinsics_known || (o.essential_with_assumed_intrinsics &&
                            o.geometry == BackgroundFlowOptions::Geometry::kBestOnMatches)) {
@@ -649,15 +654,16 @@ const char* toString(BackgroundFlowOptions::LabelFrame f) {
 
 namespace {
 
+// The F / E comparison on the valid background matches (an even subsample of at most max_n);
+// n = 0 when there are none.
 struct CheckScores {
-  double median_a = NAN, median_b = NAN;  // px
+  EpipolarComparison comparison;
   int n = 0;
 };
 
-// Median symmetric epipolar distance of the valid background matches under F_a and F_b (an even
-// subsample of at most max_n).
 CheckScores scoreOnMatches(const FlowField& m, const cv::Mat& foreground,
-                           const Eigen::Matrix3d& F_a, const Eigen::Matrix3d& F_b, int max_n) {
+                           const Eigen::Matrix3d& F_a, const Eigen::Matrix3d& F_b, int max_n,
+                           double truncation_px) {
   std::vector<Eigen::Vector2d> a, b;
   for (int y = 0; y < m.flow.rows; ++y) {
     const uchar* v = m.valid.ptr<uchar>(y);
@@ -681,13 +687,9 @@ CheckScores scoreOnMatches(const FlowField& m, const cv::Mat& foreground,
     a.swap(sa);
     b.swap(sb);
   }
-  // percentile(., 0.5) picks element n / 2, the median the F / E choice was measured with.
-  auto median = [&](const Eigen::Matrix3d& F) {
-    return std::sqrt(percentile(squaredEpipolarErrors(F, a, b), 0.5));
-  };
   c.n = static_cast<int>(a.size());
-  c.median_a = median(F_a);
-  c.median_b = median(F_b);
+  c.comparison = compareOnMatches(squaredEpipolarErrors(F_a, a, b),
+                                  squaredEpipolarErrors(F_b, a, b), truncation_px);
   return c;
 }
 
@@ -695,7 +697,12 @@ std::string checkText(const BackgroundFlowResult& r) {
   std::ostringstream t;
   t.precision(3);
   t << " (chosen on " << r.check_matches << " network matches: median " << r.check_median_F_px
-    << " px under F, " << r.check_median_E_px << " under E)";
+    << " px under F, " << r.check_median_E_px << " under E";
+  if (r.check_truncated) {
+    t << "; both above the band, truncated rms " << r.check_truncated_F_px << " / "
+      << r.check_truncated_E_px << " px";
+  }
+  t << ")";
   return t.str();
 }
 
@@ -708,6 +715,9 @@ BackgroundFlowResult estimateBackgroundFlow(
     const FlowField* check_matches, const SiftCache* sift_cache,
     const std::function<void(const Eigen::Matrix3d&)>& on_geometry) {
   const cv::Size size = image1.size();
+  if (!(o.check_truncation_px >= 0) || !std::isfinite(o.check_truncation_px)) {
+    throw Error("estimateBackgroundFlow: check_truncation_px must be finite and >= 0");
+  }
   if (check_matches && check_matches->size() != size) {
     throw Error("estimateBackgroundFlow: check_matches must have the image's size");
   }
@@ -759,12 +769,19 @@ BackgroundFlowResult estimateBackgroundFlow(
   if (e_ok && r.fit.ok() && o.geometry == BackgroundFlowOptions::Geometry::kBestOnMatches &&
       check_matches) {
     const Eigen::Matrix3d F_e = fundamentalFromEssential(r.essential.E, K, K);
-    const CheckScores c =
-        scoreOnMatches(*check_matches, foreground, r.fit.F, F_e, o.check_max_matches);
+    const CheckScores c = scoreOnMatches(*check_matches, foreground, r.fit.F, F_e,
+                                         o.check_max_matches, o.check_truncation_px);
     r.check_matches = c.n;
-    r.check_median_F_px = c.median_a;
-    r.check_median_E_px = c.median_b;
-    use_e = c.n > 0 && c.median_b < c.median_a;
+    if (c.n > 0) {
+      r.check_median_F_px = c.comparison.median_a_px;
+      r.check_median_E_px = c.comparison.median_b_px;
+      r.check_truncated = c.comparison.truncated;
+      if (c.comparison.truncated) {
+        r.check_truncated_F_px = std::sqrt(c.comparison.score_a);
+        r.check_truncated_E_px = std::sqrt(c.comparison.score_b);
+      }
+    }
+    use_e = c.n > 0 && c.comparison.b_better;
   }
   r.used_essential = use_e;
   // The prior stands in for a failed SIFT estimate (before the homography: a prior with a

@@ -13,6 +13,7 @@
 #include "semantic_flow/error.h"
 #include "semantic_flow/geometry/eight_point.h"
 #include "semantic_flow/geometry/epipolar.h"
+#include "semantic_flow/percentile.h"
 
 namespace semantic_flow {
 
@@ -458,6 +459,32 @@ Eigen::Matrix3d essentialFromFundamental(const Eigen::Matrix3d& F, const Eigen::
   const Eigen::Matrix3d out =
       svd.matrixU() * Eigen::Vector3d(s, s, 0).asDiagonal() * svd.matrixV().transpose();
   return out / out.norm();
+}
+
+EpipolarComparison compareOnMatches(const std::vector<double>& sq_errors_a,
+                                    const std::vector<double>& sq_errors_b, double truncation_px) {
+  if (sq_errors_a.empty() || sq_errors_a.size() != sq_errors_b.size()) {
+    throw Error("compareOnMatches: needs two non-empty error lists of one length");
+  }
+  if (!std::isfinite(truncation_px)) throw Error("compareOnMatches: truncation must be finite");
+  EpipolarComparison c;
+  // percentile(., 0.5) takes element n / 2, as the background's F / E choice was measured with.
+  c.median_a_px = std::sqrt(percentile(sq_errors_a, 0.5));
+  c.median_b_px = std::sqrt(percentile(sq_errors_b, 0.5));
+  c.truncated = truncation_px > 0 && std::min(c.median_a_px, c.median_b_px) > truncation_px;
+  if (!c.truncated) {
+    c.b_better = c.median_b_px < c.median_a_px;
+    return c;
+  }
+  const double t2 = truncation_px * truncation_px;
+  for (size_t i = 0; i < sq_errors_a.size(); ++i) {
+    c.score_a += std::min(sq_errors_a[i], t2);  // a match at an epipole (+inf) counts t2
+    c.score_b += std::min(sq_errors_b[i], t2);
+  }
+  c.score_a /= static_cast<double>(sq_errors_a.size());
+  c.score_b /= static_cast<double>(sq_errors_b.size());
+  c.b_better = c.score_b < c.score_a;
+  return c;
 }
 
 }  // namespace semantic_flow

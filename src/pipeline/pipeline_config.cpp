@@ -78,6 +78,15 @@ void addPipelineArguments(CliArgs& args) {
       .option("sift-resolution", "input|processing",
               "background SIFT on the input images or on the reduced ones (with --scale < 1)",
               false, "input")
+      .option("check-truncation", "PX",
+              "background F / E choice: the median distance of the network matches decides "
+              "while one median is within this many processing pixels, else the truncated "
+              "score (0 = the median always)",
+              false, std::to_string(d.background.check_truncation_px))
+      .option("sift-min-threshold", "PX",
+              "background's SIFT RANSAC threshold at least this many pixels of the image SIFT "
+              "runs on (0 = off)",
+              false, std::to_string(d.background.sift_min_threshold_px))
       .option("scale", "S", "processing scale of the input (1 = full resolution)", false,
               std::to_string(d.processing_scale))
       .option("top-k", "K", "candidates per pixel (paper: 30)", false, std::to_string(d.topk.k))
@@ -288,6 +297,10 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
       !(o.object.disparity_percentile < 0.5)) {
     throw Error("--disparity-margin must be >= 0 and --disparity-percentile in [0, 0.5)");
   }
+  o.background.check_truncation_px = args.getDouble("check-truncation");
+  if (!(o.background.check_truncation_px >= 0)) throw Error("--check-truncation must be >= 0");
+  o.background.sift_min_threshold_px = args.getDouble("sift-min-threshold");
+  if (!(o.background.sift_min_threshold_px >= 0)) throw Error("--sift-min-threshold must be >= 0");
   o.object_min_threshold_input_px = args.getDouble("object-min-threshold");
   if (!(o.object_min_threshold_input_px >= 0)) throw Error("--object-min-threshold must be >= 0");
   if (o.topk.k < 1 || o.aggregation.window < 1 || o.aggregation.window % 2 == 0) {

@@ -726,6 +726,51 @@ TEST(BackgroundFlow, SiftOnTheInputResolutionMapsToTheFlowsPixels) {
                sf::Error);
 }
 
+// The SIFT fits' inlier threshold is at least sift_min_threshold_px pixels of the image SIFT
+// runs on: with a 2x SiftSource that floor is half as many flow pixels. The fit's inliers are
+// the matches within the threshold in force of its lines.
+TEST(BackgroundFlow, TheSiftThresholdHasAFloorInPixelsOfTheSiftImage) {
+  const Street lo(forwardDrive());
+  Street hi(forwardDrive());
+  hi.size = cv::Size(640, 240);
+  hi.K << 360, 0, 319.5, 0, 360, 119.5, 0, 0, 1;
+  const sf::SiftSource source{hi.image(false), hi.image(true)};
+  sf::BackgroundFlowOptions o;
+  o.fundamental.inlier_threshold_px = 0.05;  // far below the keypoints' noise
+  o.fundamental.min_inlier_ratio = 0.0;      // report the fit whatever its inlier share
+  const auto inliersWithin = [](const sf::BackgroundGeometry& g, double px) {
+    std::vector<Eigen::Vector2d> a, b;
+    for (size_t i = 0; i < g.p1.size(); ++i) {
+      a.emplace_back(g.p1[i].x, g.p1[i].y);
+      b.emplace_back(g.p2[i].x, g.p2[i].y);
+    }
+    int n = 0;
+    for (double e : sf::squaredEpipolarErrors(g.fit.F, a, b)) n += e <= px * px;
+    return n;
+  };
+  for (const double floor_px : {0.0, 2.0}) {
+    o.sift_min_threshold_px = floor_px;
+    const sf::BackgroundGeometry plain =
+        sf::estimateBackgroundGeometry(lo.image(false), lo.image(true), cv::Mat(), lo.K, true, o);
+    const sf::BackgroundGeometry sharp = sf::estimateBackgroundGeometry(
+        lo.image(false), lo.image(true), cv::Mat(), lo.K, true, o, nullptr, &source);
+    ASSERT_GT(plain.fit.num_matches, 20);
+    ASSERT_GT(sharp.fit.num_matches, 20);
+    // In force: the option's 0.05 px, or the floor (2 px on the flow's own images, 1 flow px
+    // with SIFT on the 2x images).
+    EXPECT_EQ(plain.fit.num_inliers, inliersWithin(plain, floor_px > 0 ? 2.0 : 0.05));
+    EXPECT_EQ(sharp.fit.num_inliers, inliersWithin(sharp, floor_px > 0 ? 1.0 : 0.05));
+    if (floor_px > 0) {
+      EXPECT_EQ(plain.fit.status, sf::FitStatus::Ok) << plain.fit.reason;
+      EXPECT_GT(plain.fit.num_inliers, plain.fit.num_matches / 2);
+    }
+  }
+  o.sift_min_threshold_px = -1;
+  EXPECT_THROW(
+      sf::estimateBackgroundGeometry(lo.image(false), lo.image(true), cv::Mat(), lo.K, true, o),
+      sf::Error);
+}
+
 // A frame's SIFT found once on the whole image and filtered by the mask afterwards gives the
 // matches (and so the geometry) that a detection with the mask gives: cv::SIFT keeps its best
 // keypoints before it applies a mask.

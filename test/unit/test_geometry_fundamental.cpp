@@ -5,6 +5,7 @@
 #include "geometry_test_camera.h"
 
 #include <cmath>
+#include <limits>
 #include <random>
 #include <vector>
 
@@ -324,6 +325,46 @@ TEST(FundamentalEstimation, APriorIsOneMoreHypothesisRankedLikeTheSamples) {
   const EpipolarFit with_zero = estimateFundamental(noisy.p1, noisy.p2, options, &zero);
   EXPECT_EQ(with_zero.F, plain.F);
   EXPECT_FALSE(with_zero.from_prior);
+}
+
+// The choice between two geometries on independent matches: the median decides while one
+// median lies inside the band, the truncated score once more than half the matches are
+// outliers to both (hand-made squared distances, px^2).
+TEST(CompareOnMatches, TheMedianDecidesInsideTheBandTheTruncatedScoreBeyond) {
+  // A: 40 % of the matches at 0.5 px, the rest spread over 5..20 px; B: all at 6 px. A's
+  // median (9.4 px) is worse than B's, but under a 2 px truncation A scores 0.4 * 0.25 + 0.6 *
+  // 4 = 2.5 px^2 against B's 4.
+  std::vector<double> a, b;
+  for (int i = 0; i < 100; ++i) {
+    a.push_back(i < 40 ? 0.25 : 25.0 + 375.0 * (i - 40) / 59.0);
+    b.push_back(36.0);
+  }
+  const EpipolarComparison median_only = compareOnMatches(a, b, 0.0);
+  EXPECT_FALSE(median_only.truncated);
+  EXPECT_TRUE(median_only.b_better);
+  EXPECT_NEAR(median_only.median_b_px, 6.0, 1e-12);
+  EXPECT_GT(median_only.median_a_px, 9.0);
+  const EpipolarComparison truncated = compareOnMatches(a, b, 2.0);
+  EXPECT_TRUE(truncated.truncated);
+  EXPECT_FALSE(truncated.b_better);
+  EXPECT_NEAR(truncated.score_a, 2.5, 1e-12);
+  EXPECT_NEAR(truncated.score_b, 4.0, 1e-12);
+  // A's median inside the band: the median decides even where the truncated score disagrees
+  // (A: 60 % at 1 px, 40 % at 20 px, truncated 2.2 px^2; B: all at 1.1 px, 1.21 px^2).
+  std::vector<double> c(100, 1.0), d(100, 1.21);
+  for (int i = 60; i < 100; ++i) c[i] = 400.0;
+  const EpipolarComparison inside = compareOnMatches(c, d, 2.0);
+  EXPECT_FALSE(inside.truncated);
+  EXPECT_FALSE(inside.b_better);
+  // Ties keep A; a match at an epipole (+inf) counts as the truncation.
+  EXPECT_FALSE(compareOnMatches(d, d, 2.0).b_better);
+  std::vector<double> e = b;
+  e[0] = std::numeric_limits<double>::infinity();
+  EXPECT_NEAR(compareOnMatches(e, b, 2.0).score_a, 4.0, 1e-12);
+  // Bad input.
+  EXPECT_THROW(compareOnMatches({}, {}, 2.0), Error);
+  EXPECT_THROW(compareOnMatches(a, c, std::nan("")), Error);
+  EXPECT_THROW(compareOnMatches(a, std::vector<double>(99, 1.0), 2.0), Error);
 }
 
 }  // namespace

@@ -75,6 +75,15 @@ struct BackgroundFlowOptions {
   int sift_features = 8000;        // cv::SIFT nfeatures (0 = all)
   float sift_ratio = 0.8f;         // Lowe's ratio test
   int foreground_margin_px = 5;    // instance masks are dilated by this before SIFT
+  // The RANSAC inlier threshold of the SIFT fits (fundamental.inlier_threshold_px, in processing
+  // pixels) is raised to at least this many pixels of the image SIFT runs on: it stands for
+  // keypoint noise, like the homography and refinement scales below, which are converted the
+  // same way. At --scale 0.5 with SIFT on the input images the default 1 processing px is 2 SIFT
+  // px already (no change); at full resolution 1 px held too few of the rendered scenes' keypoints
+  // and E or F went astray (validation seed 2002, 24 pairs at scale 1: three pairs had the
+  // epipole 40-120 px off, Fl-bg 11-42 %; with 2 px pair 1's came within 15 px, Fl-bg 41.6 ->
+  // 7.5 %; figures in the README). 0 = off.
+  double sift_min_threshold_px = 2.0;
   // With intrinsics, estimate E too (always, for the comparison); use it for the flow instead
   // of F (F = K^-T E K^-1) only when this is set and E succeeded.
   // Which epipolar geometry drives the flow: the 8-point F of the SIFT inliers, the 5-point E
@@ -94,6 +103,16 @@ struct BackgroundFlowOptions {
   // calib/, kBestOnMatches 20.85 / 19.86 against F alone's 24.23.
   bool essential_with_assumed_intrinsics = true;
   int check_max_matches = 20000;  // check_matches used at most (an even subsample)
+  // The median decides while one of the two medians is at most this (processing pixels);
+  // beyond, the mean truncated squared distance does (compareOnMatches in
+  // geometry/fundamental_estimation.h: more than half the matches are outliers to both, so
+  // the medians no longer say which fits). At full resolution the network's matches are worse
+  // than at half (the 19 px receptive field sees less of a texture-less wall): on the
+  // validation seed 2002 at scale 1, pair 5's medians were 15.2 px under an F with its epipole
+  // 4600 px off and 16.3 px under an E with it 4 px off, and the F drove the flow (Fl-bg 48 %;
+  // with this 5.3 %). At scale 0.5 no validation pair changes (README "Figures"). 0 = the
+  // median always.
+  double check_truncation_px = 2.0;
   // ---- 2./3. omega labels and SGM
   EpipolarCostOptions cost;  // 8 units per score unit: see epipolar_cost_volume.h
   SgmParams sgm = [] {
@@ -261,9 +280,12 @@ struct BackgroundFlowResult {
   Eigen::Matrix3d F_used = Eigen::Matrix3d::Zero();  // what the flow used
   bool used_essential = false;                       // F_used came from E
   // kBestOnMatches: median symmetric epipolar distance (px) of the check matches under F and
-  // under E's F, and how many were used; NaN / 0 when no comparison was made.
+  // under E's F, and how many were used; NaN / 0 when no comparison was made. check_truncated:
+  // both medians exceeded check_truncation_px and the truncated scores (rms, px) decided.
   double check_median_F_px = NAN, check_median_E_px = NAN;
   int check_matches = 0;
+  bool check_truncated = false;
+  double check_truncated_F_px = NAN, check_truncated_E_px = NAN;
   EgoPriorUse prior_use = EgoPriorUse::kNone;
   Eigen::Matrix3d homography = Eigen::Matrix3d::Identity();  // kDegenerate only
   Eigen::Vector2d epipole = Eigen::Vector2d::Zero();         // o', image 2 (pixels)

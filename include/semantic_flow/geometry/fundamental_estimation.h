@@ -125,4 +125,22 @@ std::vector<double> squaredEpipolarErrors(const Eigen::Matrix3d& F,
                                           const std::vector<Eigen::Vector2d>& p1,
                                           const std::vector<Eigen::Vector2d>& p2);
 
+// Which of two epipolar geometries A and B independent matches support better, from their
+// squared distances under each (squaredEpipolarErrors, same matches in the same order).
+// The median distance decides while it is meaningful: when at least one of the two medians is
+// at most truncation_px, more than half of the matches lie inside that band for it. When both
+// exceed it, more than half are outliers to both, the medians measure how the outliers spread
+// rather than how well either geometry fits, and the mean truncated squared distance
+// min(d^2, truncation_px^2) decides instead (MSAC's score: it does not break down with the
+// outlier share). truncation_px <= 0: the median always. Throws Error when the two lists differ
+// in length or are empty, or truncation_px is not finite.
+struct EpipolarComparison {
+  double median_a_px = 0, median_b_px = 0;
+  bool truncated = false;           // the truncated score decided
+  double score_a = 0, score_b = 0;  // mean min(d^2, truncation^2), px^2 (when truncated)
+  bool b_better = false;            // strictly better; ties keep A
+};
+EpipolarComparison compareOnMatches(const std::vector<double>& sq_errors_a,
+                                    const std::vector<double>& sq_errors_b, double truncation_px);
+
 }  // namespace semantic_flow
