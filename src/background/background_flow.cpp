@@ -305,8 +305,9 @@ BackgroundGeometry estimateBackgroundGeometry(const cv::Mat& image1, const cv::M
     fo.homography_threshold_px /= std::max(fx, fy);
     fo.essential_refine_scale_px /= std::max(fx, fy);
   }
-  fo.inlier_threshold_px =
-      std::max(fo.inlier_threshold_px, o.sift_min_threshold_px / std::max(fx, fy));
+  // The floor scales with the SIFT image's width (sift_min_threshold_px is at KITTI's 1242 px).
+  const double floor_sift_px = o.sift_min_threshold_px * g1.cols / 1242.0;
+  fo.inlier_threshold_px = std::max(fo.inlier_threshold_px, floor_sift_px / std::max(fx, fy));
   g.fit = estimateFundamental(g.p1, g.p2, fo, prior_F);
   if (intrinsics_known || (o.essential_with_assumed_intrinsics &&
                            o.geometry == BackgroundFlowOptions::Geometry::kBestOnMatches)) {

@@ -85,7 +85,7 @@ void addPipelineArguments(CliArgs& args) {
               false, std::to_string(d.background.check_truncation_px))
       .option("sift-min-threshold", "PX",
               "background's SIFT RANSAC threshold at least this many pixels of the image SIFT "
-              "runs on (0 = off)",
+              "runs on per 1242 px of its width (0 = off)",
               false, std::to_string(d.background.sift_min_threshold_px))
       .option("scale", "S", "processing scale of the input (1 = full resolution)", false,
               std::to_string(d.processing_scale))

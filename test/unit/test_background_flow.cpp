@@ -727,9 +727,10 @@ TEST(BackgroundFlow, SiftOnTheInputResolutionMapsToTheFlowsPixels) {
 }
 
 // The SIFT fits' inlier threshold is at least sift_min_threshold_px pixels of the image SIFT
-// runs on: with a 2x SiftSource that floor is half as many flow pixels. The fit's inliers are
-// the matches within the threshold in force of its lines.
-TEST(BackgroundFlow, TheSiftThresholdHasAFloorInPixelsOfTheSiftImage) {
+// runs on per 1242 px of its width: on the flow's own 320 px images a 4 px floor is 1.03 px, and
+// with a 2x SiftSource it is 2.06 SIFT px, again 1.03 flow px. The fit's inliers are the matches
+// within the threshold in force of its lines.
+TEST(BackgroundFlow, TheSiftThresholdHasAFloorThatScalesWithTheSiftImage) {
   const Street lo(forwardDrive());
   Street hi(forwardDrive());
   hi.size = cv::Size(640, 240);
@@ -748,7 +749,7 @@ TEST(BackgroundFlow, TheSiftThresholdHasAFloorInPixelsOfTheSiftImage) {
     for (double e : sf::squaredEpipolarErrors(g.fit.F, a, b)) n += e <= px * px;
     return n;
   };
-  for (const double floor_px : {0.0, 2.0}) {
+  for (const double floor_px : {0.0, 4.0}) {
     o.sift_min_threshold_px = floor_px;
     const sf::BackgroundGeometry plain =
         sf::estimateBackgroundGeometry(lo.image(false), lo.image(true), cv::Mat(), lo.K, true, o);
@@ -756,13 +757,14 @@ TEST(BackgroundFlow, TheSiftThresholdHasAFloorInPixelsOfTheSiftImage) {
         lo.image(false), lo.image(true), cv::Mat(), lo.K, true, o, nullptr, &source);
     ASSERT_GT(plain.fit.num_matches, 20);
     ASSERT_GT(sharp.fit.num_matches, 20);
-    // In force: the option's 0.05 px, or the floor (2 px on the flow's own images, 1 flow px
-    // with SIFT on the 2x images).
-    EXPECT_EQ(plain.fit.num_inliers, inliersWithin(plain, floor_px > 0 ? 2.0 : 0.05));
-    EXPECT_EQ(sharp.fit.num_inliers, inliersWithin(sharp, floor_px > 0 ? 1.0 : 0.05));
+    const double in_force = floor_px > 0 ? floor_px * 320 / 1242.0 : 0.05;  // flow pixels
+    EXPECT_EQ(plain.fit.num_inliers, inliersWithin(plain, in_force));
+    EXPECT_EQ(sharp.fit.num_inliers, inliersWithin(sharp, in_force));
     if (floor_px > 0) {
       EXPECT_EQ(plain.fit.status, sf::FitStatus::Ok) << plain.fit.reason;
       EXPECT_GT(plain.fit.num_inliers, plain.fit.num_matches / 2);
+    } else {
+      EXPECT_LT(plain.fit.num_inliers, inliersWithin(plain, 1.03));  // the floor matters
     }
   }
   o.sift_min_threshold_px = -1;

@@ -76,13 +76,17 @@ struct BackgroundFlowOptions {
   float sift_ratio = 0.8f;         // Lowe's ratio test
   int foreground_margin_px = 5;    // instance masks are dilated by this before SIFT
   // The RANSAC inlier threshold of the SIFT fits (fundamental.inlier_threshold_px, in processing
-  // pixels) is raised to at least this many pixels of the image SIFT runs on: it stands for
-  // keypoint noise, like the homography and refinement scales below, which are converted the
-  // same way. At --scale 0.5 with SIFT on the input images the default 1 processing px is 2 SIFT
-  // px already (no change); at full resolution 1 px held too few of the rendered scenes' keypoints
-  // and E or F went astray (validation seed 2002, 24 pairs at scale 1: three pairs had the
-  // epipole 40-120 px off, Fl-bg 11-42 %; with 2 px pair 1's came within 15 px, Fl-bg 41.6 ->
-  // 7.5 %; figures in the README). 0 = off.
+  // pixels) is raised to at least this many pixels of the image SIFT runs on, per 1242 px of its
+  // width (KITTI's): it stands for keypoint noise, like the homography and refinement scales
+  // below, which are converted to processing pixels the same way, and SIFT's localisation error
+  // grows with the keypoint's scale, which for one scene grows with the resolution. At --scale
+  // 0.5 with SIFT on 1242 px inputs the default 1 processing px is 2 SIFT px already, and on
+  // 621 px inputs at scale 1 the floor is 1 px (no change either way). At 1242 px and scale 1,
+  // 1 px held too few of the rendered scenes' keypoints and E or F went astray (validation seed
+  // 2002, 24 pairs at scale 1: three pairs had the epipole 40-120 px off, Fl-bg 11-42 %; with
+  // 2 px pair 1's came within 15 px, Fl-bg 41.6 -> 7.5 %). A floor of 2 px on the 621 px demo
+  // frames instead moved two of its seven pairs' epipoles 27 and 87 px off (Fl-bg 3.97 -> 10.11,
+  // 27.47 -> 38.47) and mended one (8.36 -> 3.78). Figures in the README. 0 = off.
   double sift_min_threshold_px = 2.0;
   // With intrinsics, estimate E too (always, for the comparison); use it for the flow instead
   // of F (F = K^-T E K^-1) only when this is set and E succeeded.
