@@ -150,6 +150,15 @@ sf::RigidMotion forwardDrive() {
                          Eigen::Vector3d(0.03, 0.0, -1.0));
 }
 
+// The forward drive seen by a camera of twice the resolution: its 2x area-reduced images are
+// Street(forwardDrive())'s (x_lo = (x_hi + 0.5) / 2 - 0.5), for SIFT on the input resolution.
+Street forwardDriveAt2x() {
+  Street hi(forwardDrive());
+  hi.size = cv::Size(640, 240);
+  hi.K << 360, 0, 319.5, 0, 360, 119.5, 0, 0, 1;
+  return hi;
+}
+
 // Share (%) of `region` pixels (with flow in view) whose estimate is invalid or off by > 3 px.
 struct Score {
   double fl = 0, density = 0;
@@ -696,10 +705,7 @@ TEST(BackgroundFlow, AnEgoMotionPriorJoinsTheRansacAndStandsInWhenSiftFails) {
 // reduced images' pixels (on the true F of that grid), and there are more of them.
 TEST(BackgroundFlow, SiftOnTheInputResolutionMapsToTheFlowsPixels) {
   const Street lo(forwardDrive());
-  Street hi(forwardDrive());
-  hi.size = cv::Size(640, 240);
-  // The camera whose 2x area-reduced image is lo's: x_lo = (x_hi + 0.5) / 2 - 0.5.
-  hi.K << 360, 0, 319.5, 0, 360, 119.5, 0, 0, 1;
+  const Street hi = forwardDriveAt2x();
   const sf::SiftSource source{hi.image(false), hi.image(true)};
   const sf::BackgroundGeometry plain =
       sf::estimateBackgroundGeometry(lo.image(false), lo.image(true), cv::Mat(), lo.K, true);
@@ -732,9 +738,7 @@ TEST(BackgroundFlow, SiftOnTheInputResolutionMapsToTheFlowsPixels) {
 // within the threshold in force of its lines.
 TEST(BackgroundFlow, TheSiftThresholdHasAFloorThatScalesWithTheSiftImage) {
   const Street lo(forwardDrive());
-  Street hi(forwardDrive());
-  hi.size = cv::Size(640, 240);
-  hi.K << 360, 0, 319.5, 0, 360, 119.5, 0, 0, 1;
+  const Street hi = forwardDriveAt2x();
   const sf::SiftSource source{hi.image(false), hi.image(true)};
   sf::BackgroundFlowOptions o;
   o.fundamental.inlier_threshold_px = 0.05;  // far below the keypoints' noise
