@@ -139,6 +139,14 @@ void drawSample(std::mt19937_64& rng, size_t n, size_t* idx) {
   }
 }
 
+// MSAC's cost: the sum of min(e, t2) over squared errors e (a match at an epipole, +inf,
+// counts t2).
+double truncatedCost(const std::vector<double>& sq_errors, double t2) {
+  double sum = 0;
+  for (double e : sq_errors) sum += std::min(e, t2);
+  return sum;
+}
+
 void scoreAll(const Eigen::Matrix3d& F, const Matches& m, const FundamentalOptions& o,
               EpipolarFit* fit) {
   const std::vector<double> err = squaredEpipolarErrors(F, m.p1, m.p2);
@@ -155,8 +163,7 @@ void scoreAll(const Eigen::Matrix3d& F, const Matches& m, const FundamentalOptio
     }
   }
   fit->median_sq_error = median(err);
-  fit->truncated_cost = 0;
-  for (double e : err) fit->truncated_cost += std::min(e, thr2);
+  fit->truncated_cost = truncatedCost(err, thr2);
   fit->inlier_rms_px = fit->num_inliers ? std::sqrt(sum / fit->num_inliers) : 0;
 }
 
@@ -477,12 +484,9 @@ EpipolarComparison compareOnMatches(const std::vector<double>& sq_errors_a,
     return c;
   }
   const double t2 = truncation_px * truncation_px;
-  for (size_t i = 0; i < sq_errors_a.size(); ++i) {
-    c.score_a += std::min(sq_errors_a[i], t2);  // a match at an epipole (+inf) counts t2
-    c.score_b += std::min(sq_errors_b[i], t2);
-  }
-  c.score_a /= static_cast<double>(sq_errors_a.size());
-  c.score_b /= static_cast<double>(sq_errors_b.size());
+  const double n = static_cast<double>(sq_errors_a.size());
+  c.score_a = truncatedCost(sq_errors_a, t2) / n;
+  c.score_b = truncatedCost(sq_errors_b, t2) / n;
   c.b_better = c.score_b < c.score_a;
   return c;
 }
