@@ -83,7 +83,7 @@ struct BackgroundFlowOptions {
   // 0.5 with SIFT on 1242 px inputs the default 1 processing px is 2 SIFT px already, and on
   // 621 px inputs at scale 1 the floor is 1 px (no change either way). At 1242 px and scale 1,
   // 1 px held too few of the rendered scenes' keypoints and E or F went astray (validation seed
-  // 2002, 24 pairs at scale 1: three pairs had the epipole 40-120 px off, Fl-bg 11-42 %; with
+  // 2002, 24 pairs at scale 1: three pairs had the epipole 22-114 px off, Fl-bg 11-42 %; with
   // 2 px pair 1's came within 15 px, Fl-bg 41.6 -> 7.5 %). A floor of 2 px on the 621 px demo
   // frames instead moved two of its seven pairs' epipoles 27 and 87 px off (Fl-bg 3.97 -> 10.11,
   // 27.47 -> 38.47) and mended one (8.36 -> 3.78). Figures in the README. 0 = off.
@@ -113,7 +113,7 @@ struct BackgroundFlowOptions {
   // the medians no longer say which fits). At full resolution the network's matches are worse
   // than at half (the 19 px receptive field sees less of a texture-less wall): on the
   // validation seed 2002 at scale 1, pair 5's medians were 15.2 px under an F with its epipole
-  // 4600 px off and 16.3 px under an E with it 4 px off, and the F drove the flow (Fl-bg 48 %;
+  // 5200 px off and 16.3 px under an E with it 6 px off, and the F drove the flow (Fl-bg 48 %;
   // with this 5.3 %). At scale 0.5 no validation pair changes (README "Figures"). 0 = the
   // median always.
   double check_truncation_px = 2.0;
