@@ -10,15 +10,15 @@
 namespace semantic_flow {
 
 struct KittiPair {
-  std::string id;          // e.g. "000042"
-  std::string image1;      // always present
-  std::string image2;      // always present
-  std::string flow_occ;    // empty when absent
-  std::string flow_noc;    // empty when absent
-  std::string obj_map;     // empty when absent
-  std::string instance;    // empty when absent
-  std::string calib;       // empty when absent
-  std::string motion;      // empty when absent
+  std::string id;        // e.g. "000042"
+  std::string image1;    // always present
+  std::string image2;    // always present
+  std::string flow_occ;  // empty when absent
+  std::string flow_noc;  // empty when absent
+  std::string obj_map;   // empty when absent
+  std::string instance;  // empty when absent
+  std::string calib;     // empty when absent
+  std::string motion;    // empty when absent
 };
 
 // Lists every pair whose two images exist, sorted by id. Throws semantic_flow::Error when

@@ -17,7 +17,9 @@ struct FeatureMap {
   FeatureMap(int w, int h, int d)
       : width(w), height(h), dim(d), data(static_cast<size_t>(w) * h * d, 0.f) {}
   bool empty() const { return data.empty(); }
-  const float* at(int x, int y) const { return data.data() + (static_cast<size_t>(y) * width + x) * dim; }
+  const float* at(int x, int y) const {
+    return data.data() + (static_cast<size_t>(y) * width + x) * dim;
+  }
   float* at(int x, int y) { return data.data() + (static_cast<size_t>(y) * width + x) * dim; }
 };
 
