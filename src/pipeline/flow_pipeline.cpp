@@ -1,4 +1,5 @@
 #include "semantic_flow/pipeline/flow_pipeline.h"
+#include "semantic_flow/pipeline/flow_selection.h"
 
 #include <algorithm>
 #include <atomic>
@@ -7,8 +8,10 @@
 #include <exception>
 #include <functional>
 #include <future>
+#include <iomanip>
 #include <map>
 #include <set>
+#include <sstream>
 #include <thread>
 
 #include <opencv2/core/utility.hpp>
@@ -198,6 +201,41 @@ std::vector<ObjectFlowResult> estimateObjects(const FeatureMap& f1, const Featur
   return results;
 }
 
+// The objects run once per scale rule (PipelineOptions::object_scale_rules), and each object
+// keeps the rule whose flow image 2 confirms best: the lowest mean census cost over its mask
+// (flow_selection.h) of its planes where it has them, else of its semi-dense SGM flow. On the
+// first rule on a tie or when no rule has a pixel to compare. `run_rule(inputs, rule, results,
+// planes)` runs every object with one rule.
+template <class RunRule>
+void chooseObjectRules(const cv::Mat& image1, const cv::Mat& image2,
+                       const std::vector<cv::Mat>& masks, const std::vector<double>& rules,
+                       const ObjectFlowInputs& inputs, const RunRule& run_rule,
+                       std::vector<ObjectFlowResult>& results, std::vector<FlowField>& planes) {
+  std::vector<std::vector<ObjectFlowResult>> runs(rules.size());
+  std::vector<std::vector<FlowField>> run_planes(rules.size());
+  for (size_t v = 0; v < rules.size(); ++v) run_rule(inputs, rules[v], runs[v], run_planes[v]);
+  const cv::Mat census1 = censusBits(toGrey8(image1)), census2 = censusBits(toGrey8(image2));
+  results.assign(masks.size(), ObjectFlowResult());
+  planes.assign(masks.size(), FlowField());
+  for (size_t i = 0; i < masks.size(); ++i) {
+    std::vector<const FlowField*> candidates;
+    for (size_t v = 0; v < rules.size(); ++v) {
+      candidates.push_back(run_planes[v][i].empty() ? &runs[v][i].flow : &run_planes[v][i]);
+    }
+    std::vector<double> costs;
+    const int best = std::max(0, selectByCensus(census1, census2, masks[i], candidates, &costs));
+    results[i] = std::move(runs[best][i]);
+    planes[i] = std::move(run_planes[best][i]);
+    std::ostringstream text;
+    text << "; scale rule " << rules[best] << " chosen by census cost (";
+    for (size_t v = 0; v < rules.size(); ++v) {
+      text << (v ? ", " : "") << rules[v] << ": " << std::setprecision(4) << costs[v];
+    }
+    text << ")";
+    results[i].status_text += text.str();
+  }
+}
+
 }  // namespace
 
 struct FlowPipeline::Frame {
@@ -238,6 +276,9 @@ void FlowPipeline::setOptions(const PipelineOptions& options) {
   }
   for (double f : options.object_scales) {
     if (!(f > 1.0 && f < 8.0)) throw Error("FlowPipeline: object_scales must be in (1, 8)");
+  }
+  for (double a : options.object_scale_rules) {
+    if (!(a >= 0.0 && a <= 4.0)) throw Error("FlowPipeline: object_scale_rules must be in [0, 4]");
   }
   const bool reload = options.descriptor == Descriptor::kNetwork &&
                       (!extractor_ || options.model_path != options_.model_path ||
@@ -433,21 +474,37 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
   std::vector<ObjectFlowResult> results;
   std::vector<FlowField> object_planes(ids.size());
   // background_F: zero without a background geometry.
-  const auto run_objects = [&](const Eigen::Matrix3d& background_F) {
-    const auto t = Clock::now();
-    ObjectFlowInputs inputs = object_inputs;
-    inputs.background_F = background_F;
-    results = estimateObjects(a.features, b.features, masks, ids, confident.matches, a.K,
-                              object_opts, inputs);
+  // One object run with the scale rule `rule` (EpipolarCostOptions::
+  // alternative_level_exponent): every object's SGM result and, where it has them, its planes.
+  const auto run_rule = [&](const ObjectFlowInputs& inputs, double rule,
+                            std::vector<ObjectFlowResult>& rs, std::vector<FlowField>& planes) {
+    ObjectFlowOptions opts = object_opts;
+    opts.cost.alternative_level_exponent = static_cast<float>(rule);
+    rs = estimateObjects(a.features, b.features, masks, ids, confident.matches, a.K, opts, inputs);
+    planes.assign(ids.size(), FlowField());
     for (size_t i = 0; i < ids.size(); ++i) {
-      const ObjectFlowResult& r = results[i];
+      const ObjectFlowResult& r = rs[i];
       const bool row_envelope =
           options_.object_row_envelope == ObjectRowEnvelope::kAll ||
           (options_.object_row_envelope == ObjectRowEnvelope::kBackgroundF && r.background_F);
       if (options_.object_planes && !r.kept_labels.empty() && r.lr_kept >= kMinPlanePixels) {
-        object_planes[i] = slantedPlaneFlow(a.image, r.search, r.kept_labels, r.depth_sign,
-                                            options_.background.planes, r.delta, row_envelope);
+        planes[i] = slantedPlaneFlow(a.image, r.search, r.kept_labels, r.depth_sign,
+                                     options_.background.planes, r.delta, row_envelope);
       }
+    }
+  };
+  const auto run_objects = [&](const Eigen::Matrix3d& background_F) {
+    const auto t = Clock::now();
+    ObjectFlowInputs inputs = object_inputs;
+    inputs.background_F = background_F;
+    // The rules change the costs only where there are shrunk copies to choose from.
+    const std::vector<double> rules = inputs.levels1.empty() || options_.object_scale_rules.empty()
+                                          ? std::vector<double>{0.0}
+                                          : options_.object_scale_rules;
+    if (rules.size() == 1) {
+      run_rule(inputs, rules[0], results, object_planes);
+    } else {
+      chooseObjectRules(a.image, b.image, masks, rules, inputs, run_rule, results, object_planes);
     }
     out.seconds.objects = since(t);
   };

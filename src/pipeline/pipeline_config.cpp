@@ -19,16 +19,20 @@ std::string defaultModelPath() {
 
 namespace {
 
-std::string joinScales(const std::vector<double>& scales) {
-  if (scales.empty()) return "none";
+// A list of numbers as the options print it ("none" when empty).
+std::string joinNumbers(const std::vector<double>& values) {
+  if (values.empty()) return "none";
   std::ostringstream s;
-  for (size_t i = 0; i < scales.size(); ++i) s << (i ? "," : "") << scales[i];
+  for (size_t i = 0; i < values.size(); ++i) s << (i ? "," : "") << values[i];
   return s.str();
 }
 
-std::vector<double> parseScales(const std::string& text) {
+// Comma-separated numbers for --`option`, each accepted by `ok` (`range` says which in the
+// error); an empty list is an error.
+template <class Accept>
+std::vector<double> parseNumbers(const std::string& text, const std::string& option,
+                                 const std::string& range, const Accept& ok) {
   std::vector<double> out;
-  if (text == "none") return out;
   std::istringstream in(text);
   std::string item;
   while (std::getline(in, item, ',')) {
@@ -39,14 +43,24 @@ std::vector<double> parseScales(const std::string& text) {
     } catch (const std::exception&) {
       used = 0;
     }
-    if (item.empty() || used != item.size() || !(v > 1.0 && v < 8.0)) {
-      throw Error("--object-scales must be 'none' or comma-separated factors in (1, 8) (got '" +
-                  text + "')");
+    if (item.empty() || used != item.size() || !ok(v)) {
+      throw Error("--" + option + " must be " + range + " (got '" + text + "')");
     }
     out.push_back(v);
   }
-  if (out.empty()) throw Error("--object-scales is empty (use 'none' to switch it off)");
+  if (out.empty()) throw Error("--" + option + " is empty");
   return out;
+}
+
+std::vector<double> parseScales(const std::string& text) {
+  if (text == "none") return {};
+  return parseNumbers(text, "object-scales", "'none' or comma-separated factors in (1, 8)",
+                      [](double v) { return v > 1.0 && v < 8.0; });
+}
+
+std::vector<double> parseRules(const std::string& text) {
+  return parseNumbers(text, "object-scale-rules", "comma-separated exponents in [0, 4]",
+                      [](double v) { return v >= 0.0 && v <= 4.0; });
 }
 
 // True for `yes`, false for `no`, an Error naming the option for anything else.
@@ -207,7 +221,13 @@ void addPipelineArguments(CliArgs& args) {
       .option("object-scales", "LIST|none",
               "shrink factors of the scale-adaptive object costs, comma-separated (none = the "
               "paper's plain costs)",
-              false, joinScales(d.object_scales));
+              false, joinNumbers(d.object_scales))
+      .option("object-scale-rules", "LIST",
+              "with object scales: one objects run per rule a (0 = each label on the copy "
+              "nearest to its expansion e, a > 0 = the better of the copies nearest to e and e^a), "
+              "each object keeping the flow with the lowest census cost against image 2; one "
+              "value = one run",
+              false, joinNumbers(d.object_scale_rules));
 }
 
 PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
@@ -280,6 +300,7 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   o.background.extrapolation_stop_at_foreground =
       twoWayChoice(args, "extrapolation-foreground", "stop", "skip");
   o.object_scales = parseScales(args.get("object-scales"));
+  o.object_scale_rules = parseRules(args.get("object-scale-rules"));
   o.object_planes = twoWayChoice(args, "object-fill", "planes", "epic");
   o.object_row_envelope = parseObjectRowEnvelope(args.get("object-rows"));
   o.upsample_within_labels = twoWayChoice(args, "upsampling", "labels", "bilinear");

@@ -231,6 +231,25 @@ LevelChoice chooseLevels(const Pyramid& pa, const Pyramid& pb, float expansion) 
   return c;
 }
 
+// The better of two scores where either may be NaN (a level the label's position leaves).
+inline float betterScore(float s1, float s2) {
+  return std::isfinite(s2) && !(s2 <= s1) ? s2 : s1;
+}
+
+// A label's score under EpipolarCostOptions::alternative_level_exponent `alt`: `score(c)` on
+// the levels nearest to the expansion e and, when alt > 0 picks other levels, on those nearest
+// to e^alt, the better of the two.
+template <class ScoreOn>
+float adaptiveScore(const Pyramid& pa, const Pyramid& pb, float expansion, float alt,
+                    const ScoreOn& score) {
+  const LevelChoice c = chooseLevels(pa, pb, expansion);
+  const float s = score(c);
+  if (!(alt > 0.f)) return s;
+  const LevelChoice c2 = chooseLevels(pa, pb, std::pow(std::max(expansion, 1e-3f), alt));
+  if (c2.a == c.a && c2.b == c.b) return s;
+  return betterScore(s, score(c2));
+}
+
 // search.expansion(x, y, k) of every integer label k from its position `pos[k]`, the pixel's
 // distance to the epipole computed once.
 void labelExpansions(const EpipolarSearch& search, int x, int y, const cv::Point2f* pos,
@@ -244,7 +263,7 @@ void labelExpansions(const EpipolarSearch& search, int x, int y, const cv::Point
 // fp32 scores of every label into `slices` (NaN where a label leaves image B), with the
 // scale-adaptive levels when there are any.
 void scoreFloat(const FeatureMap& fa, const FeatureMap& fb, const EpipolarSearch& search,
-                const Pyramid& pa, const Pyramid& pb, std::vector<cv::Mat>& slices) {
+                const Pyramid& pa, const Pyramid& pb, float alt, std::vector<cv::Mat>& slices) {
   const cv::Rect& roi = search.roi;
   const int n = search.labels();
   cv::parallel_for_(cv::Range(0, roi.height), [&](const cv::Range& r) {
@@ -263,26 +282,28 @@ void scoreFloat(const FeatureMap& fa, const FeatureMap& fb, const EpipolarSearch
         labelExpansions(search, x, y, positions.data(), expansions.data());
         for (int k = 0; k < n; ++k) {
           const cv::Point2f pos = positions[k];
-          float score = std::nanf("");
-          const LevelChoice c = chooseLevels(pa, pb, expansions[k]);
-          const int lb = c.b, la = c.a;
-          if (lb >= 0) {
-            const cv::Point2f q = pb.toLevel(lb, pos);
-            score = bilinearScore(f, *pb.levels[lb].features, q.x, q.y);
-          } else if (la >= 0) {
-            float* fl = a_level.data() + static_cast<size_t>(la) * fa.dim;
-            if (a_state[la] == 0) {
-              const cv::Point2f q = pa.toLevel(
-                  la, cv::Point2f(static_cast<float>(x + roi.x), static_cast<float>(y + roi.y)));
-              a_state[la] = sampleFeature(*pa.levels[la].features, q.x, q.y, fl) ? 1 : -1;
+          const auto score_on = [&](const LevelChoice& c) {
+            float score = std::nanf("");
+            const int lb = c.b, la = c.a;
+            if (lb >= 0) {
+              const cv::Point2f q = pb.toLevel(lb, pos);
+              score = bilinearScore(f, *pb.levels[lb].features, q.x, q.y);
+            } else if (la >= 0) {
+              float* fl = a_level.data() + static_cast<size_t>(la) * fa.dim;
+              if (a_state[la] == 0) {
+                const cv::Point2f q = pa.toLevel(
+                    la, cv::Point2f(static_cast<float>(x + roi.x), static_cast<float>(y + roi.y)));
+                a_state[la] = sampleFeature(*pa.levels[la].features, q.x, q.y, fl) ? 1 : -1;
+              }
+              // A's patch shrunk to B's size against B's full-size feature.
+              if (a_state[la] > 0) score = bilinearScore(fl, fb, pos.x, pos.y);
+            } else {
+              score = bilinearScore(f, fb, pos.x, pos.y);
             }
-            // A's patch shrunk to B's size against B's full-size feature.
-            if (a_state[la] > 0) score = bilinearScore(fl, fb, pos.x, pos.y);
-          } else {
-            score = bilinearScore(f, fb, pos.x, pos.y);
-          }
-          // An infinite feature would otherwise spread through the aggregation window.
-          slices[k].at<float>(y, x) = std::isfinite(score) ? score : std::nanf("");
+            // An infinite feature would otherwise spread through the aggregation window.
+            return std::isfinite(score) ? score : std::nanf("");
+          };
+          slices[k].at<float>(y, x) = adaptiveScore(pa, pb, expansions[k], alt, score_on);
         }
       }
     }
@@ -330,7 +351,7 @@ bool quantizeVector(const float* f, int dim, int stride, uint8_t* out, QueryInt8
 // sampled per pixel, are quantised per vector. 3-4x faster than scoreFloat; costs differ by
 // about one SGM unit (test_sgm_cost_volume).
 void scoreInt8(const FeatureMap& fa, const FeatureMap& fb, const EpipolarSearch& search,
-               const Pyramid& pa, const Pyramid& pb, std::vector<cv::Mat>& slices) {
+               const Pyramid& pa, const Pyramid& pb, float alt, std::vector<cv::Mat>& slices) {
   const cv::Rect& roi = search.roi;
   const int n = search.labels();
   const bool adaptive = !pa.levels.empty() || !pb.levels.empty();
@@ -375,33 +396,35 @@ void scoreInt8(const FeatureMap& fa, const FeatureMap& fb, const EpipolarSearch&
         std::fill(a_state.begin(), a_state.end(), 0);
         labelExpansions(search, x, y, pos.data(), expansions.data());
         for (int k = 0; k < n; ++k) {
-          float score = std::nanf("");
-          const LevelChoice c = chooseLevels(pa, pb, expansions[k]);
-          const int lb = c.b, la = c.a;
-          if (lb >= 0) {
-            const cv::Point2f q = pb.toLevel(lb, pos[k]);
-            const FeatureMap& level = *pb.levels[lb].features;
-            const detail::QuantizedMap& ql = qb_levels[lb];
-            if (!ql.data.empty())
-              score = bilinearScoreInt8(a, ql, q.x, q.y, level.width, level.height);
-          } else if (la >= 0) {
-            if (a_state[la] == 0) {
-              const cv::Point2f q =
-                  pa.toLevel(la, cv::Point2f(static_cast<float>(xa), static_cast<float>(ya)));
-              uint8_t* al = a_level.data() + static_cast<size_t>(la) * qa.stride;
-              a_state[la] =
-                  sampleFeature(*pa.levels[la].features, q.x, q.y, a_float.data()) &&
-                          quantizeVector(a_float.data(), fa.dim, qa.stride, al, &a_query[la])
-                      ? 1
-                      : -1;
+          const auto score_on = [&](const LevelChoice& c) {
+            float score = std::nanf("");
+            const int lb = c.b, la = c.a;
+            if (lb >= 0) {
+              const cv::Point2f q = pb.toLevel(lb, pos[k]);
+              const FeatureMap& level = *pb.levels[lb].features;
+              const detail::QuantizedMap& ql = qb_levels[lb];
+              if (!ql.data.empty())
+                score = bilinearScoreInt8(a, ql, q.x, q.y, level.width, level.height);
+            } else if (la >= 0) {
+              if (a_state[la] == 0) {
+                const cv::Point2f q =
+                    pa.toLevel(la, cv::Point2f(static_cast<float>(xa), static_cast<float>(ya)));
+                uint8_t* al = a_level.data() + static_cast<size_t>(la) * qa.stride;
+                a_state[la] =
+                    sampleFeature(*pa.levels[la].features, q.x, q.y, a_float.data()) &&
+                            quantizeVector(a_float.data(), fa.dim, qa.stride, al, &a_query[la])
+                        ? 1
+                        : -1;
+              }
+              // A's patch shrunk to B's size against B's full-size feature.
+              if (a_state[la] > 0)
+                score = bilinearScoreInt8(a_query[la], qb, pos[k].x, pos[k].y, fb.width, fb.height);
+            } else {
+              score = bilinearScoreInt8(a, qb, pos[k].x, pos[k].y, fb.width, fb.height);
             }
-            // A's patch shrunk to B's size against B's full-size feature.
-            if (a_state[la] > 0)
-              score = bilinearScoreInt8(a_query[la], qb, pos[k].x, pos[k].y, fb.width, fb.height);
-          } else {
-            score = bilinearScoreInt8(a, qb, pos[k].x, pos[k].y, fb.width, fb.height);
-          }
-          slices[k].at<float>(y, x) = score;
+            return score;
+          };
+          slices[k].at<float>(y, x) = adaptiveScore(pa, pb, expansions[k], alt, score_on);
         }
       }
     }
@@ -572,10 +595,13 @@ CostVolume buildEpipolarCostVolume(const FeatureMap& fa, const FeatureMap& fb,
   std::vector<cv::Mat> slices(n);
   for (auto& s : slices) s = cv::Mat(roi.size(), CV_32F, cv::Scalar(std::nanf("")));
   const Pyramid pa(fa, levels_a), pb(fb, levels_b);
+  if (!(o.alternative_level_exponent >= 0.f)) {
+    throw Error("buildEpipolarCostVolume: alternative_level_exponent must be >= 0");
+  }
   if (o.int8) {
-    scoreInt8(fa, fb, search, pa, pb, slices);
+    scoreInt8(fa, fb, search, pa, pb, o.alternative_level_exponent, slices);
   } else {
-    scoreFloat(fa, fb, search, pa, pb, slices);
+    scoreFloat(fa, fb, search, pa, pb, o.alternative_level_exponent, slices);
   }
   cv::parallel_for_(cv::Range(0, n), [&](const cv::Range& r) {
     ScoreAggregationScratch scratch;

@@ -189,6 +189,36 @@ TEST(FlowPipeline, BadInputIsAClearError) {
   EXPECT_THROW(sf::FlowPipeline{net}, sf::Error);
   net.model_path = "/nonexistent/model.sfnet";
   EXPECT_THROW(sf::FlowPipeline{net}, sf::Error);
+  sf::PipelineOptions bad_rule = censusOptions();
+  bad_rule.object_scale_rules = {0.0, -0.5};
+  EXPECT_THROW(sf::FlowPipeline{bad_rule}, sf::Error);
+}
+
+// With several scale rules every object that ran its SGM says which rule it kept and what
+// each cost; with one rule the objects run once and say nothing of it.
+TEST(FlowPipeline, EachObjectReportsTheScaleRuleItKept) {
+  const sf::DriveSequence drive(11, 2, cv::Size(320, 96));
+  const sf::SyntheticPair p = drive.pair(0);
+  ASSERT_GT(p.objects.size(), 0u);
+  sf::PipelineOptions o = censusOptions();
+  ASSERT_GT(o.object_scale_rules.size(), 1u);
+  const auto count_chosen = [&](const sf::PipelineOptions& opts) {
+    const sf::PipelineResult r = sf::FlowPipeline(opts).process(toInput(p));
+    int chosen = 0, ok = 0, objects = 0;
+    for (const sf::ObjectReport& rep : r.objects) {
+      if (rep.instance_id == 0) continue;
+      ++objects;
+      ok += rep.status == "ok";
+      chosen += rep.status_text.find("chosen by census cost") != std::string::npos;
+    }
+    EXPECT_GT(ok, 0);
+    return std::make_pair(objects, chosen);
+  };
+  const auto [objects, chosen] = count_chosen(o);
+  EXPECT_GT(objects, 0);
+  EXPECT_EQ(chosen, objects);
+  o.object_scale_rules = {0.0};
+  EXPECT_EQ(count_chosen(o).second, 0);
 }
 
 TEST(FlowPipeline, ObjectRowEnvelopeNamesRoundTripAndBadOnesAreRejected) {

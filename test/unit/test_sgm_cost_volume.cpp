@@ -57,12 +57,12 @@ struct Scene {
       for (int x = 0; x < size.width; ++x) tex.at(map(Eigen::Vector2d(x, y)), f.at(x, y));
     return f;
   }
-  // A copy shrunk by kScale: level pixel (xl, yl) shows full-size point ((xl + 0.5) w / wl - 0.5,
+  // A copy shrunk by `scale`: level pixel (xl, yl) shows full-size point ((xl + 0.5) w / wl - 0.5,
   // ...), and its feature is `tex` at `map` of that point.
   template <class Map>
-  FeatureMap shrunk(const Texture& tex, Map map) const {
-    const int wl = static_cast<int>(std::lround(size.width / kScale));
-    const int hl = static_cast<int>(std::lround(size.height / kScale));
+  FeatureMap shrunk(const Texture& tex, Map map, double scale = kScale) const {
+    const int wl = static_cast<int>(std::lround(size.width / scale));
+    const int hl = static_cast<int>(std::lround(size.height / scale));
     FeatureMap f(wl, hl, dim);
     for (int y = 0; y < hl; ++y)
       for (int x = 0; x < wl; ++x) {
@@ -164,6 +164,39 @@ TEST(EpipolarCostVolume, ExpansionReadsTheShrunkCopyOfImageB) {
   const double without = shareRight(buildEpipolarCostVolume(fa, fb, s, o), s, kScale - 1.0, sc.o);
   EXPECT_GT(with, 95.0);
   EXPECT_LT(without, 30.0);
+}
+
+// alternative_level_exponent a: a label also reads the copy nearest to e^a. Image B is image A
+// magnified by kScale, but here the copy at kScale shows an unrelated texture and only the one
+// at kScale^2 shows A's: the right labels (e = kScale) win with a = 2 and not with a = 0.
+TEST(EpipolarCostVolume, AlternativeExponentAlsoReadsTheCopyNearestToEToThePowerA) {
+  const Scene sc;
+  const Texture a(sc.dim, 1), unrelated(sc.dim, 2);
+  const auto b_to_a = [&](const Eigen::Vector2d& X) -> Eigen::Vector2d {
+    return sc.o + (X - sc.o) / kScale;
+  };
+  const auto same = [](const Eigen::Vector2d& p) { return p; };
+  const FeatureMap fa = sc.features(a, same);
+  const FeatureMap fb = sc.features(unrelated, same);
+  const FeatureMap near_copy = sc.shrunk(unrelated, same);
+  const FeatureMap far_copy = sc.shrunk(a, b_to_a, kScale * kScale);
+  const std::vector<ScaledFeatures> lb = {{kScale, &near_copy}, {kScale * kScale, &far_copy}};
+  const EpipolarSearch s = search(sc, -1.0, 0.f, 20.f);
+  EpipolarCostOptions o;
+  o.aggregation_iterations = 0;
+  o.cost_per_score = 32.f;  // as above
+  const double nearest_only =
+      shareRight(buildEpipolarCostVolume(fa, fb, s, o, {}, lb), s, kScale - 1.0, sc.o);
+  o.alternative_level_exponent = 2.f;
+  const double with_alternative =
+      shareRight(buildEpipolarCostVolume(fa, fb, s, o, {}, lb), s, kScale - 1.0, sc.o);
+  EXPECT_LT(nearest_only, 30.0);
+  EXPECT_GT(with_alternative, 95.0);
+  // The fp32 path agrees.
+  o.int8 = false;
+  EXPECT_GT(shareRight(buildEpipolarCostVolume(fa, fb, s, o, {}, lb), s, kScale - 1.0, sc.o), 95.0);
+  o.alternative_level_exponent = -1.f;
+  EXPECT_THROW(buildEpipolarCostVolume(fa, fb, s, o, {}, lb), Error);
 }
 
 TEST(EpipolarCostVolume, ContractionReadsTheShrunkCopyOfImageA) {

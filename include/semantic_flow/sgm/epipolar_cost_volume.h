@@ -98,6 +98,13 @@ struct EpipolarCostOptions {
   // Scores from int8 copies of the features (AVX-512 VNNI; matcher/quantized_features.h)
   // instead of fp32: several times faster, costs within about one unit.
   bool int8 = true;
+  // With scale-adaptive levels (below): 0 scores each label on the copy nearest to its
+  // expansion e only; a > 0 also scores it on the copy nearest to e^a and keeps the better of
+  // the two (not in the paper). The side of a parked car seen at a grazing angle stretches
+  // along the epipolar line by about e^2 and across it by e, the back of a car ahead by e both
+  // ways, so no single copy suits every surface; FlowPipeline runs the objects with several
+  // such rules and keeps, per object, the flow that image 2 confirms best (flow_selection.h).
+  float alternative_level_exponent = 0.f;
 };
 
 // Buffers of aggregateScores, kept between calls (one per thread).
