@@ -58,10 +58,14 @@ std::vector<double> parseScales(const std::string& text) {
                       [](double v) { return v > 1.0 && v < 8.0; });
 }
 
-std::vector<double> parseRules(const std::string& text) {
+}  // namespace
+
+std::vector<double> parseObjectScaleRules(const std::string& text) {
   return parseNumbers(text, "object-scale-rules", "comma-separated exponents in [0, 4]",
                       [](double v) { return v >= 0.0 && v <= 4.0; });
 }
+
+namespace {
 
 // True for `yes`, false for `no`, an Error naming the option for anything else.
 bool twoWayChoice(const CliArgs& args, const std::string& name, const std::string& yes,
@@ -300,7 +304,7 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   o.background.extrapolation_stop_at_foreground =
       twoWayChoice(args, "extrapolation-foreground", "stop", "skip");
   o.object_scales = parseScales(args.get("object-scales"));
-  o.object_scale_rules = parseRules(args.get("object-scale-rules"));
+  o.object_scale_rules = parseObjectScaleRules(args.get("object-scale-rules"));
   o.object_planes = twoWayChoice(args, "object-fill", "planes", "epic");
   o.object_row_envelope = parseObjectRowEnvelope(args.get("object-rows"));
   o.upsample_within_labels = twoWayChoice(args, "upsampling", "labels", "bilinear");

@@ -574,6 +574,7 @@ void FlowNodelet::configCb(SemanticFlowConfig& c, uint32_t) {
   o.object.background_last_resort =
       twoWayParam(c.object_fallback, "object_fallback", "background", "matches");
   o.object.lr_tolerance_px = static_cast<float>(c.object_lr_tolerance_px);
+  o.object_scale_rules = parsedParam(c.object_scale_rules, parseObjectScaleRules, "0,0.5,2");
   o.object.held_out_margin = c.held_out_margin;
   o.object.fundamental.inlier_threshold_px = c.ransac_threshold_px;
   o.background.fundamental.inlier_threshold_px = c.ransac_threshold_px;
