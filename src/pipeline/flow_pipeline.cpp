@@ -152,7 +152,8 @@ void interpolateInside(const cv::Mat& image, const cv::Mat& mask, const FlowFiel
   }
 }
 
-// The objects' flows (each independent of the others), results in the order of `masks`.
+// The objects' flows (each independent of the others), results in the order of `masks`;
+// `geometry` (optional): an earlier run's results, whose F each object reuses.
 // Objects that hold at least half of the pixels still to do run alone, with their stages' own
 // parallel loops; the others run in parallel over the objects, largest first, each on one
 // thread (OpenCV runs a nested parallel_for_ serially): the per-object SGM is sequential, and
@@ -163,13 +164,18 @@ std::vector<ObjectFlowResult> estimateObjects(const FeatureMap& f1, const Featur
                                               const std::vector<int>& ids,
                                               const FlowField& confident, const Eigen::Matrix3d& K,
                                               const ObjectFlowOptions& options,
-                                              const ObjectFlowInputs& inputs) {
+                                              const ObjectFlowInputs& inputs,
+                                              const std::vector<ObjectFlowResult>* geometry) {
   const size_t n = masks.size();
+  if (geometry && geometry->size() != n) {
+    throw Error("FlowPipeline: internal error: reused object geometry of another frame");
+  }
   std::vector<ObjectFlowResult> results(n);
   std::vector<std::exception_ptr> errors(n);
   const auto run = [&](size_t i) {
     try {
-      results[i] = estimateObjectFlow(f1, f2, masks[i], confident, K, ids[i], options, inputs);
+      results[i] = estimateObjectFlow(f1, f2, masks[i], confident, K, ids[i], options, inputs,
+                                      geometry ? &(*geometry)[i] : nullptr);
     } catch (...) {
       errors[i] = std::current_exception();
     }
@@ -204,8 +210,8 @@ std::vector<ObjectFlowResult> estimateObjects(const FeatureMap& f1, const Featur
 // The objects run once per scale rule (PipelineOptions::object_scale_rules), and each object
 // keeps the rule whose flow image 2 confirms best: the lowest mean census cost over its mask
 // (flow_selection.h) of its planes where it has them, else of its semi-dense SGM flow. On the
-// first rule on a tie or when no rule has a pixel to compare. `run_rule(inputs, rule, results,
-// planes)` runs every object with one rule.
+// first rule on a tie or when no rule has a pixel to compare. `run_rule(inputs, rule, geometry,
+// results, planes)` runs every object with one rule (reusing `geometry`'s F when not null).
 template <class RunRule>
 void chooseObjectRules(const cv::Mat& image1, const cv::Mat& image2,
                        const std::vector<cv::Mat>& masks, const std::vector<double>& rules,
@@ -213,7 +219,10 @@ void chooseObjectRules(const cv::Mat& image1, const cv::Mat& image2,
                        std::vector<ObjectFlowResult>& results, std::vector<FlowField>& planes) {
   std::vector<std::vector<ObjectFlowResult>> runs(rules.size());
   std::vector<std::vector<FlowField>> run_planes(rules.size());
-  for (size_t v = 0; v < rules.size(); ++v) run_rule(inputs, rules[v], runs[v], run_planes[v]);
+  // The rules change only the costs: the later runs reuse the first run's F of each object.
+  for (size_t v = 0; v < rules.size(); ++v) {
+    run_rule(inputs, rules[v], v == 0 ? nullptr : &runs[0], runs[v], run_planes[v]);
+  }
   const cv::Mat census1 = censusBits(toGrey8(image1)), census2 = censusBits(toGrey8(image2));
   results.assign(masks.size(), ObjectFlowResult());
   planes.assign(masks.size(), FlowField());
@@ -477,10 +486,12 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
   // One object run with the scale rule `rule` (EpipolarCostOptions::
   // alternative_level_exponent): every object's SGM result and, where it has them, its planes.
   const auto run_rule = [&](const ObjectFlowInputs& inputs, double rule,
+                            const std::vector<ObjectFlowResult>* geometry,
                             std::vector<ObjectFlowResult>& rs, std::vector<FlowField>& planes) {
     ObjectFlowOptions opts = object_opts;
     opts.cost.alternative_level_exponent = static_cast<float>(rule);
-    rs = estimateObjects(a.features, b.features, masks, ids, confident.matches, a.K, opts, inputs);
+    rs = estimateObjects(a.features, b.features, masks, ids, confident.matches, a.K, opts, inputs,
+                         geometry);
     planes.assign(ids.size(), FlowField());
     for (size_t i = 0; i < ids.size(); ++i) {
       const ObjectFlowResult& r = rs[i];
@@ -502,7 +513,7 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
                                           ? std::vector<double>{0.0}
                                           : options_.object_scale_rules;
     if (rules.size() == 1) {
-      run_rule(inputs, rules[0], results, object_planes);
+      run_rule(inputs, rules[0], nullptr, results, object_planes);
     } else {
       chooseObjectRules(a.image, b.image, masks, rules, inputs, run_rule, results, object_planes);
     }

@@ -166,6 +166,52 @@ void setLabels(EpipolarSearch& s, const std::vector<float>& g,
   s.second_scale = wall_scale;
 }
 
+// The object's F from its confident matches p1 -> p2: the 8-point fit, the 5-point E as its
+// rescue, the background's F when it explains them (ObjectFlowOptions), into r.fit and the
+// flags that say which.
+void fitObjectF(const std::vector<cv::Point2f>& p1, const std::vector<cv::Point2f>& p2,
+                const Eigen::Matrix3d& K, const Eigen::Matrix3d& background_F,
+                const ObjectFlowOptions& o, bool intrinsics_known, ObjectFlowResult& r) {
+  r.fit = estimateFundamental(p1, p2, o.fundamental);
+  // The 8-point F is undetermined when the matches are (nearly) coplanar -- one side of a car --
+  // while Nister's 5-point essential matrix is not: with calibrated intrinsics it rescues such
+  // objects before they fall back (measured with sf_object_bench on the validation scenes).
+  // Only as a rescue: when both fit, the free F's lower median wins the comparison anyway.
+  if (!r.fit.ok() && o.essential_hypothesis &&
+      (intrinsics_known || o.essential_with_assumed_intrinsics)) {
+    FundamentalOptions eo = o.fundamental;
+    eo.homography_inlier_fraction = 0;  // a plane does not make E degenerate
+    const EssentialFit e = estimateEssential(p1, p2, K, eo);
+    if (e.ok()) {
+      r.fit = e;  // its EpipolarFit part: F = K^-T E K^-1, inliers, residuals, status
+      r.essential_F = true;
+    }
+  }
+  if (o.background_hypothesis && background_F.allFinite() && background_F.norm() > 0) {
+    EpipolarFit bg =
+        scoreBackgroundF(background_F, p1, p2, o.fundamental, std::max(8, o.min_background_matches),
+                         o.background_min_inlier_ratio);
+    bool take = bg.ok() && (!r.fit.ok() || bg.median_sq_error <= r.fit.median_sq_error);
+    if (!take && bg.ok() && o.held_out_selection) {
+      take = heldOutPrefersBackground(background_F, p1, p2, o.fundamental, o.held_out_margin);
+      r.held_out_background = take;
+    }
+    // background_last_resort: a BadFit has enough inliers, too small a share of them.
+    if (!take && !r.fit.ok() && o.background_last_resort && bg.status == FitStatus::BadFit) {
+      bg.reason =
+          std::string("own F ") + toString(r.fit.status) + ": " + r.fit.reason + "; " + bg.reason;
+      take = true;
+      r.last_resort_background = true;
+    }
+    if (take) {
+      r.fit = std::move(bg);
+      r.background_F = true;
+    } else if (!r.fit.ok()) {
+      r.fit.reason += "; " + bg.reason;
+    }
+  }
+}
+
 }  // namespace
 
 const char* toString(ObjectLabelFrame f) {
@@ -234,7 +280,7 @@ bool heldOutPrefersBackground(const Eigen::Matrix3d& background_F,
 ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, const cv::Mat& mask,
                                     const FlowField& confident, const Eigen::Matrix3d& K,
                                     int instance_id, const ObjectFlowOptions& o,
-                                    const ObjectFlowInputs& in) {
+                                    const ObjectFlowInputs& in, const ObjectFlowResult* geometry) {
   const Eigen::Matrix3d& background_F = in.background_F;
   const auto t0 = std::chrono::steady_clock::now();
   const cv::Size size(f1.width, f1.height);
@@ -267,43 +313,22 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
     }
   }
   r.confident_matches = static_cast<int>(p1.size());
-  r.fit = estimateFundamental(p1, p2, o.fundamental);
-  // The 8-point F is undetermined when the matches are (nearly) coplanar -- one side of a car --
-  // while Nister's 5-point essential matrix is not: with calibrated intrinsics it rescues such
-  // objects before they fall back (measured with sf_object_bench on the validation scenes).
-  // Only as a rescue: when both fit, the free F's lower median wins the comparison anyway.
-  if (!r.fit.ok() && o.essential_hypothesis &&
-      (in.intrinsics_known || o.essential_with_assumed_intrinsics)) {
-    FundamentalOptions eo = o.fundamental;
-    eo.homography_inlier_fraction = 0;  // a plane does not make E degenerate
-    const EssentialFit e = estimateEssential(p1, p2, K, eo);
-    if (e.ok()) {
-      r.fit = e;  // its EpipolarFit part: F = K^-T E K^-1, inliers, residuals, status
-      r.essential_F = true;
+  if (geometry) {
+    if (geometry->instance_id != instance_id ||
+        geometry->confident_matches != r.confident_matches) {
+      throw Error("estimateObjectFlow: the reused geometry belongs to another object");
     }
-  }
-  if (o.background_hypothesis && background_F.allFinite() && background_F.norm() > 0) {
-    EpipolarFit bg =
-        scoreBackgroundF(background_F, p1, p2, o.fundamental, std::max(8, o.min_background_matches),
-                         o.background_min_inlier_ratio);
-    bool take = bg.ok() && (!r.fit.ok() || bg.median_sq_error <= r.fit.median_sq_error);
-    if (!take && bg.ok() && o.held_out_selection) {
-      take = heldOutPrefersBackground(background_F, p1, p2, o.fundamental, o.held_out_margin);
-      r.held_out_background = take;
+    if (geometry->status == ObjectFlowStatus::kFallback) return *geometry;
+    if (geometry->fit.inliers.size() != p1.size()) {
+      throw Error("estimateObjectFlow: the reused geometry belongs to other matches");
     }
-    // background_last_resort: a BadFit has enough inliers, too small a share of them.
-    if (!take && !r.fit.ok() && o.background_last_resort && bg.status == FitStatus::BadFit) {
-      bg.reason =
-          std::string("own F ") + toString(r.fit.status) + ": " + r.fit.reason + "; " + bg.reason;
-      take = true;
-      r.last_resort_background = true;
-    }
-    if (take) {
-      r.fit = std::move(bg);
-      r.background_F = true;
-    } else if (!r.fit.ok()) {
-      r.fit.reason += "; " + bg.reason;
-    }
+    r.fit = geometry->fit;
+    r.background_F = geometry->background_F;
+    r.held_out_background = geometry->held_out_background;
+    r.last_resort_background = geometry->last_resort_background;
+    r.essential_F = geometry->essential_F;
+  } else {
+    fitObjectF(p1, p2, K, background_F, o, in.intrinsics_known, r);
   }
   if (!r.fit.ok() && !r.last_resort_background) {
     useNetworkMatches(r, mask, confident,
