@@ -194,8 +194,8 @@ TEST(FlowPipeline, BadInputIsAClearError) {
   EXPECT_THROW(sf::FlowPipeline{bad_rule}, sf::Error);
 }
 
-// With several scale rules every object that ran its SGM says which rule it kept and what
-// each cost; with one rule the objects run once and say nothing of it.
+// With several scale rules every object (fallbacks too) says which rule it kept and what each
+// cost; with one rule the objects run once and say nothing of it.
 TEST(FlowPipeline, EachObjectReportsTheScaleRuleItKept) {
   const sf::DriveSequence drive(11, 2, cv::Size(320, 96));
   const sf::SyntheticPair p = drive.pair(0);

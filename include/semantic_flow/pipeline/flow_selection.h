@@ -15,7 +15,10 @@ namespace semantic_flow {
 
 // The 5x5 census of a CV_8UC1 image: bit k of each CV_32S value says whether the k-th
 // neighbour (row-major, the centre skipped: 24 bits) is darker than the centre. Borders are
-// replicated. Throws Error on an empty or non-CV_8UC1 image.
+// replicated. Throws Error on an empty or non-CV_8UC1 image. The same transform as
+// matcher/census_descriptor.h, which spreads it into float vectors for the matcher's dot
+// products; here one 32-bit word per pixel and a popcount keep the comparison of whole
+// objects cheap.
 cv::Mat censusBits(const cv::Mat& grey);
 
 // The mean Hamming distance (0..24) between census1 at p and census2 at round(p + u(p)) over
