@@ -152,30 +152,25 @@ void interpolateInside(const cv::Mat& image, const cv::Mat& mask, const FlowFiel
   }
 }
 
-// The objects' flows (each independent of the others), results in the order of `masks`;
-// `geometry` (optional): an earlier run's results, whose F each object reuses.
+// The objects' flows (each independent of the others) under each scale rule: results[i][r] is
+// object i's (in the order of `masks`) under rules[r] (estimateObjectFlows).
 // Objects that hold at least half of the pixels still to do run alone, with their stages' own
 // parallel loops; the others run in parallel over the objects, largest first, each on one
 // thread (OpenCV runs a nested parallel_for_ serially): the per-object SGM is sequential, and
 // a frame has many small objects (a street of parked cars). Errors are rethrown here, on the
 // calling thread.
-std::vector<ObjectFlowResult> estimateObjects(const FeatureMap& f1, const FeatureMap& f2,
-                                              const std::vector<cv::Mat>& masks,
-                                              const std::vector<int>& ids,
-                                              const FlowField& confident, const Eigen::Matrix3d& K,
-                                              const ObjectFlowOptions& options,
-                                              const ObjectFlowInputs& inputs,
-                                              const std::vector<ObjectFlowResult>* geometry) {
+std::vector<std::vector<ObjectFlowResult>> estimateObjects(
+    const FeatureMap& f1, const FeatureMap& f2, const std::vector<cv::Mat>& masks,
+    const std::vector<int>& ids, const FlowField& confident, const Eigen::Matrix3d& K,
+    const ObjectFlowOptions& options, const ObjectFlowInputs& inputs,
+    const std::vector<float>& rules) {
   const size_t n = masks.size();
-  if (geometry && geometry->size() != n) {
-    throw Error("FlowPipeline: internal error: reused object geometry of another frame");
-  }
-  std::vector<ObjectFlowResult> results(n);
+  std::vector<std::vector<ObjectFlowResult>> results(n);
   std::vector<std::exception_ptr> errors(n);
   const auto run = [&](size_t i) {
     try {
-      results[i] = estimateObjectFlow(f1, f2, masks[i], confident, K, ids[i], options, inputs,
-                                      geometry ? &(*geometry)[i] : nullptr);
+      results[i] =
+          estimateObjectFlows(f1, f2, masks[i], confident, K, ids[i], options, inputs, rules);
     } catch (...) {
       errors[i] = std::current_exception();
     }
@@ -207,34 +202,28 @@ std::vector<ObjectFlowResult> estimateObjects(const FeatureMap& f1, const Featur
   return results;
 }
 
-// The objects run once per scale rule (PipelineOptions::object_scale_rules), and each object
-// keeps the rule whose flow image 2 confirms best: the lowest mean census cost over its mask
-// (flow_selection.h) of its planes where it has them, else of its semi-dense SGM flow. On the
-// first rule on a tie or when no rule has a pixel to compare. `run_rule(inputs, rule, geometry,
-// results, planes)` runs every object with one rule (reusing `geometry`'s F when not null).
-template <class RunRule>
+// Each object keeps the scale rule (PipelineOptions::object_scale_rules) whose flow image 2
+// confirms best: the lowest mean census cost over its mask (flow_selection.h) of its planes
+// where it has them, else of its semi-dense SGM flow. On the first rule on a tie or when no
+// rule has a pixel to compare. `runs[i][r]` / `run_planes[i][r]`: object i's result and planes
+// under rules[r]; the chosen ones are moved into `results` / `planes`.
 void chooseObjectRules(const cv::Mat& image1, const cv::Mat& image2,
-                       const std::vector<cv::Mat>& masks, const std::vector<double>& rules,
-                       const ObjectFlowInputs& inputs, const RunRule& run_rule,
+                       const std::vector<cv::Mat>& masks, const std::vector<float>& rules,
+                       std::vector<std::vector<ObjectFlowResult>>& runs,
+                       std::vector<std::vector<FlowField>>& run_planes,
                        std::vector<ObjectFlowResult>& results, std::vector<FlowField>& planes) {
-  std::vector<std::vector<ObjectFlowResult>> runs(rules.size());
-  std::vector<std::vector<FlowField>> run_planes(rules.size());
-  // The rules change only the costs: the later runs reuse the first run's F of each object.
-  for (size_t v = 0; v < rules.size(); ++v) {
-    run_rule(inputs, rules[v], v == 0 ? nullptr : &runs[0], runs[v], run_planes[v]);
-  }
   const cv::Mat census1 = censusBits(toGrey8(image1)), census2 = censusBits(toGrey8(image2));
   results.assign(masks.size(), ObjectFlowResult());
   planes.assign(masks.size(), FlowField());
   for (size_t i = 0; i < masks.size(); ++i) {
     std::vector<const FlowField*> candidates;
     for (size_t v = 0; v < rules.size(); ++v) {
-      candidates.push_back(run_planes[v][i].empty() ? &runs[v][i].flow : &run_planes[v][i]);
+      candidates.push_back(run_planes[i][v].empty() ? &runs[i][v].flow : &run_planes[i][v]);
     }
     std::vector<double> costs;
     const int best = std::max(0, selectByCensus(census1, census2, masks[i], candidates, &costs));
-    results[i] = std::move(runs[best][i]);
-    planes[i] = std::move(run_planes[best][i]);
+    results[i] = std::move(runs[i][best]);
+    planes[i] = std::move(run_planes[i][best]);
     std::ostringstream text;
     text << "; scale rule " << rules[best] << " chosen by census cost (";
     for (size_t v = 0; v < rules.size(); ++v) {
@@ -483,39 +472,41 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
   std::vector<ObjectFlowResult> results;
   std::vector<FlowField> object_planes(ids.size());
   // background_F: zero without a background geometry.
-  // One object run with the scale rule `rule` (EpipolarCostOptions::
-  // alternative_level_exponent): every object's SGM result and, where it has them, its planes.
-  const auto run_rule = [&](const ObjectFlowInputs& inputs, double rule,
-                            const std::vector<ObjectFlowResult>* geometry,
-                            std::vector<ObjectFlowResult>& rs, std::vector<FlowField>& planes) {
-    ObjectFlowOptions opts = object_opts;
-    opts.cost.alternative_level_exponent = static_cast<float>(rule);
-    rs = estimateObjects(a.features, b.features, masks, ids, confident.matches, a.K, opts, inputs,
-                         geometry);
-    planes.assign(ids.size(), FlowField());
-    for (size_t i = 0; i < ids.size(); ++i) {
-      const ObjectFlowResult& r = rs[i];
-      const bool row_envelope =
-          options_.object_row_envelope == ObjectRowEnvelope::kAll ||
-          (options_.object_row_envelope == ObjectRowEnvelope::kBackgroundF && r.background_F);
-      if (options_.object_planes && !r.kept_labels.empty() && r.lr_kept >= kMinPlanePixels) {
-        planes[i] = slantedPlaneFlow(a.image, r.search, r.kept_labels, r.depth_sign,
-                                     options_.background.planes, r.delta, row_envelope);
-      }
-    }
-  };
   const auto run_objects = [&](const Eigen::Matrix3d& background_F) {
     const auto t = Clock::now();
     ObjectFlowInputs inputs = object_inputs;
     inputs.background_F = background_F;
     // The rules change the costs only where there are shrunk copies to choose from.
-    const std::vector<double> rules = inputs.levels1.empty() || options_.object_scale_rules.empty()
-                                          ? std::vector<double>{0.0}
-                                          : options_.object_scale_rules;
+    std::vector<float> rules{0.f};
+    if (!inputs.levels1.empty() && !options_.object_scale_rules.empty()) {
+      rules.assign(options_.object_scale_rules.begin(), options_.object_scale_rules.end());
+    }
+    std::vector<std::vector<ObjectFlowResult>> runs = estimateObjects(
+        a.features, b.features, masks, ids, confident.matches, a.K, object_opts, inputs, rules);
+    // Each object's slanted planes under each rule, where it has enough pixels after the
+    // left-right check.
+    std::vector<std::vector<FlowField>> run_planes(ids.size(),
+                                                   std::vector<FlowField>(rules.size()));
+    for (size_t i = 0; i < ids.size(); ++i) {
+      for (size_t v = 0; v < rules.size(); ++v) {
+        const ObjectFlowResult& r = runs[i][v];
+        const bool row_envelope =
+            options_.object_row_envelope == ObjectRowEnvelope::kAll ||
+            (options_.object_row_envelope == ObjectRowEnvelope::kBackgroundF && r.background_F);
+        if (options_.object_planes && !r.kept_labels.empty() && r.lr_kept >= kMinPlanePixels) {
+          run_planes[i][v] = slantedPlaneFlow(a.image, r.search, r.kept_labels, r.depth_sign,
+                                              options_.background.planes, r.delta, row_envelope);
+        }
+      }
+    }
     if (rules.size() == 1) {
-      run_rule(inputs, rules[0], nullptr, results, object_planes);
+      results.clear();
+      for (size_t i = 0; i < ids.size(); ++i) {
+        results.push_back(std::move(runs[i][0]));
+        object_planes[i] = std::move(run_planes[i][0]);
+      }
     } else {
-      chooseObjectRules(a.image, b.image, masks, rules, inputs, run_rule, results, object_planes);
+      chooseObjectRules(a.image, b.image, masks, rules, runs, run_planes, results, object_planes);
     }
     out.seconds.objects = since(t);
   };

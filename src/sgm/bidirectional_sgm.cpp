@@ -40,23 +40,48 @@ BidirectionalSgmResult sgmWithLeftRightCheck(
     const EpipolarCostOptions& cost, const SgmParams& sgm, float lr_tolerance_px,
     int backward_dilation_px, const std::vector<ScaledFeatures>& levels1,
     const std::vector<ScaledFeatures>& levels2) {
-  BidirectionalSgmResult r;
-  auto t0 = std::chrono::steady_clock::now();
-  r.forward = semiGlobalMatching(buildEpipolarCostVolume(f1, f2, fwd, cost, levels1, levels2),
-                                 fwd.mask, sgm);
-  r.sgm_valid = cv::countNonZero(r.forward.label >= 0);
-  r.seconds_forward = since(t0);
-  r.kept = cv::Mat(fwd.roi.size(), CV_32F, cv::Scalar(kSgmInvalidLabel));
+  return std::move(sgmWithLeftRightCheckRules(
+                       f1, f2, fwd, make_backward, cost, {cost.alternative_level_exponent}, sgm,
+                       lr_tolerance_px, backward_dilation_px, levels1, levels2)
+                       .front());
+}
 
-  const cv::Mat footprint = forwardFootprint(fwd, r.forward.subpixel, cv::Size(f2.width, f2.height),
-                                             backward_dilation_px);
-  if (cv::countNonZero(footprint) == 0) return r;
+std::vector<BidirectionalSgmResult> sgmWithLeftRightCheckRules(
+    const FeatureMap& f1, const FeatureMap& f2, const EpipolarSearch& fwd,
+    const std::function<EpipolarSearch(const cv::Mat& footprint2)>& make_backward,
+    const EpipolarCostOptions& cost, const std::vector<float>& rules, const SgmParams& sgm,
+    float lr_tolerance_px, int backward_dilation_px, const std::vector<ScaledFeatures>& levels1,
+    const std::vector<ScaledFeatures>& levels2) {
+  std::vector<BidirectionalSgmResult> rs(rules.size());
+  auto t0 = std::chrono::steady_clock::now();
+  std::vector<CostVolume> forward =
+      buildEpipolarCostVolumes(f1, f2, fwd, cost, rules, levels1, levels2);
+  const cv::Size size2(f2.width, f2.height);
+  cv::Mat footprint = cv::Mat::zeros(size2, CV_8U);
+  for (size_t v = 0; v < rules.size(); ++v) {
+    BidirectionalSgmResult& r = rs[v];
+    r.forward = semiGlobalMatching(forward[v], fwd.mask, sgm);
+    forward[v] = CostVolume();  // SGM is done with it
+    r.sgm_valid = cv::countNonZero(r.forward.label >= 0);
+    r.kept = cv::Mat(fwd.roi.size(), CV_32F, cv::Scalar(kSgmInvalidLabel));
+    footprint |= forwardFootprint(fwd, r.forward.subpixel, size2, backward_dilation_px);
+  }
+  const double forward_seconds = since(t0) / static_cast<double>(rules.size());
+  for (BidirectionalSgmResult& r : rs) r.seconds_forward = forward_seconds;
+  if (cv::countNonZero(footprint) == 0) return rs;
+  // One backward search over where any rule's forward winners landed, so that its scores too
+  // are shared; with one rule it is that rule's own footprint.
   t0 = std::chrono::steady_clock::now();
   const EpipolarSearch bwd = make_backward(footprint);
-  r.backward = semiGlobalMatching(buildEpipolarCostVolume(f2, f1, bwd, cost, levels2, levels1),
-                                  bwd.mask, sgm);
-  r.backward_ran = true;
-  r.seconds_backward = since(t0);
+  std::vector<CostVolume> backward =
+      buildEpipolarCostVolumes(f2, f1, bwd, cost, rules, levels2, levels1);
+  for (size_t v = 0; v < rules.size(); ++v) {
+    BidirectionalSgmResult& r = rs[v];
+    r.backward = semiGlobalMatching(backward[v], bwd.mask, sgm);
+    backward[v] = CostVolume();
+    r.backward_ran = true;
+  }
+  const double backward_seconds = since(t0) / static_cast<double>(rules.size());
 
   t0 = std::chrono::steady_clock::now();
   // The check works in roi coordinates of both searches.
@@ -69,10 +94,14 @@ BidirectionalSgmResult sgmWithLeftRightCheck(
     const cv::Point2f q = bwd.position(p.x, p.y, l);
     return cv::Point2f(q.x - fwd.roi.x, q.y - fwd.roi.y);
   };
-  r.kept =
-      leftRightCheck(r.forward.subpixel, r.backward.subpixel, mapping, lr_tolerance_px, &r.stats);
-  r.seconds_check = since(t0);
-  return r;
+  for (BidirectionalSgmResult& r : rs) {
+    r.seconds_backward = backward_seconds;
+    r.kept =
+        leftRightCheck(r.forward.subpixel, r.backward.subpixel, mapping, lr_tolerance_px, &r.stats);
+  }
+  const double check_seconds = since(t0) / static_cast<double>(rules.size());
+  for (BidirectionalSgmResult& r : rs) r.seconds_check = check_seconds;
+  return rs;
 }
 
 }  // namespace semantic_flow

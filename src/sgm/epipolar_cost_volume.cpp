@@ -222,9 +222,14 @@ struct Pyramid {
 struct LevelChoice {
   int a = -1, b = -1;
 };
-LevelChoice chooseLevels(const Pyramid& pa, const Pyramid& pb, float expansion) {
-  if (pa.levels.empty() && pb.levels.empty()) return {};
-  const float log_e = std::log(std::max(expansion, 1e-3f));
+// log(e) as the level choice reads it (e clamped to 1e-3: a label that shrinks the image
+// a thousandfold takes the smallest copy anyway).
+constexpr float kMinExpansion = 1e-3f;
+inline float logExpansion(float expansion) {
+  return std::log(std::max(expansion, kMinExpansion));
+}
+const float kLogMinExpansion = std::log(kMinExpansion);
+inline LevelChoice chooseLevelsLog(const Pyramid& pa, const Pyramid& pb, float log_e) {
   LevelChoice c;
   if (log_e > 0) c.b = pb.nearest(log_e);
   if (log_e < 0) c.a = pa.nearest(-log_e);
@@ -236,18 +241,43 @@ inline float betterScore(float s1, float s2) {
   return std::isfinite(s2) && !(s2 <= s1) ? s2 : s1;
 }
 
-// A label's score under EpipolarCostOptions::alternative_level_exponent `alt`: `score(c)` on
-// the levels nearest to the expansion e and, when alt > 0 picks other levels, on those nearest
-// to e^alt, the better of the two.
+inline bool sameLevels(const LevelChoice& x, const LevelChoice& y) {
+  return x.a == y.a && x.b == y.b;
+}
+
+// The copies scored for one label under several rules, each distinct pair once (the rules
+// share the copies nearest to e, and two exponents often pick the same copies for e^a).
+struct RuleScratch {
+  std::vector<LevelChoice> seen;
+  std::vector<float> seen_score;
+  explicit RuleScratch(size_t rules) : seen(rules), seen_score(rules) {}
+};
+
+// A label's score under each rule (EpipolarCostOptions::alternative_level_exponent) alts[r]
+// into out[r]: `score(c)` on the copies `c` nearest to the expansion e and, when alts[r] > 0
+// picks other copies, on those nearest to e^alts[r], the better of the two. `log_e` =
+// logExpansion(e); the copies of e^a are chosen from a * log_e rather than from log(pow(e, a))
+// (pow and log per label and rule were an eighth of a pair's CPU time with three rules).
 template <class ScoreOn>
-float adaptiveScore(const Pyramid& pa, const Pyramid& pb, float expansion, float alt,
-                    const ScoreOn& score) {
-  const LevelChoice c = chooseLevels(pa, pb, expansion);
+void ruleScores(const Pyramid& pa, const Pyramid& pb, float log_e, const LevelChoice& c,
+                const std::vector<float>& alts, const ScoreOn& score, RuleScratch& scratch,
+                float* out) {
   const float s = score(c);
-  if (!(alt > 0.f)) return s;
-  const LevelChoice c2 = chooseLevels(pa, pb, std::pow(std::max(expansion, 1e-3f), alt));
-  if (c2.a == c.a && c2.b == c.b) return s;
-  return betterScore(s, score(c2));
+  int n_seen = 0;
+  for (size_t r = 0; r < alts.size(); ++r) {
+    out[r] = s;
+    if (!(alts[r] > 0.f)) continue;
+    const LevelChoice c2 = chooseLevelsLog(pa, pb, std::max(alts[r] * log_e, kLogMinExpansion));
+    if (sameLevels(c2, c)) continue;
+    int i = 0;
+    while (i < n_seen && !sameLevels(scratch.seen[i], c2)) ++i;
+    if (i == n_seen) {
+      scratch.seen[i] = c2;
+      scratch.seen_score[i] = score(c2);
+      ++n_seen;
+    }
+    out[r] = betterScore(s, scratch.seen_score[i]);
+  }
 }
 
 // search.expansion(x, y, k) of every integer label k from its position `pos[k]`, the pixel's
@@ -260,10 +290,14 @@ void labelExpansions(const EpipolarSearch& search, int x, int y, const cv::Point
   for (int k = 0; k < n; ++k) expansion[k] = expansionFrom(search, from, pos[k]);
 }
 
+// Each label's score slices, one set per rule: slices[r][k] (roi-sized CV_32F).
+using RuleSlices = std::vector<std::vector<cv::Mat>>;
+
 // fp32 scores of every label into `slices` (NaN where a label leaves image B), with the
-// scale-adaptive levels when there are any.
+// scale-adaptive levels when there are any, for each rule of `alts`.
 void scoreFloat(const FeatureMap& fa, const FeatureMap& fb, const EpipolarSearch& search,
-                const Pyramid& pa, const Pyramid& pb, float alt, std::vector<cv::Mat>& slices) {
+                const Pyramid& pa, const Pyramid& pb, const std::vector<float>& alts,
+                RuleSlices& slices) {
   const cv::Rect& roi = search.roi;
   const int n = search.labels();
   cv::parallel_for_(cv::Range(0, roi.height), [&](const cv::Range& r) {
@@ -272,6 +306,8 @@ void scoreFloat(const FeatureMap& fa, const FeatureMap& fb, const EpipolarSearch
     std::vector<int8_t> a_state(pa.levels.size());  // 0 unknown, 1 sampled, -1 outside
     std::vector<cv::Point2f> positions(n);
     std::vector<float> expansions(n);
+    RuleScratch rule_scratch(alts.size());
+    std::vector<float> scores(alts.size());
     for (int y = r.start; y < r.end; ++y) {
       const uchar* m = search.mask.ptr<uchar>(y);
       for (int x = 0; x < roi.width; ++x) {
@@ -303,7 +339,10 @@ void scoreFloat(const FeatureMap& fa, const FeatureMap& fb, const EpipolarSearch
             // An infinite feature would otherwise spread through the aggregation window.
             return std::isfinite(score) ? score : std::nanf("");
           };
-          slices[k].at<float>(y, x) = adaptiveScore(pa, pb, expansions[k], alt, score_on);
+          const float log_e = logExpansion(expansions[k]);
+          ruleScores(pa, pb, log_e, chooseLevelsLog(pa, pb, log_e), alts, score_on, rule_scratch,
+                     scores.data());
+          for (size_t v = 0; v < alts.size(); ++v) slices[v][k].at<float>(y, x) = scores[v];
         }
       }
     }
@@ -351,7 +390,8 @@ bool quantizeVector(const float* f, int dim, int stride, uint8_t* out, QueryInt8
 // sampled per pixel, are quantised per vector. 3-4x faster than scoreFloat; costs differ by
 // about one SGM unit (test_sgm_cost_volume).
 void scoreInt8(const FeatureMap& fa, const FeatureMap& fb, const EpipolarSearch& search,
-               const Pyramid& pa, const Pyramid& pb, float alt, std::vector<cv::Mat>& slices) {
+               const Pyramid& pa, const Pyramid& pb, const std::vector<float>& alts,
+               RuleSlices& slices) {
   const cv::Rect& roi = search.roi;
   const int n = search.labels();
   const bool adaptive = !pa.levels.empty() || !pb.levels.empty();
@@ -374,6 +414,10 @@ void scoreInt8(const FeatureMap& fa, const FeatureMap& fb, const EpipolarSearch&
     std::vector<int8_t> a_state(pa.levels.size());  // 0 unknown, 1 sampled, -1 outside
     std::vector<cv::Point2f> pos(n);
     std::vector<float> expansions(n);
+    std::vector<float> log_e(n);
+    std::vector<LevelChoice> nearest(n);
+    RuleScratch rule_scratch(alts.size());
+    std::vector<float> scores(alts.size());
     for (int y = r.start; y < r.end; ++y) {
       const uchar* m = search.mask.ptr<uchar>(y);
       for (int x = 0; x < roi.width; ++x) {
@@ -388,14 +432,34 @@ void scoreInt8(const FeatureMap& fa, const FeatureMap& fb, const EpipolarSearch&
           for (int k = 0; k < n; ++k) {
             if (k + kAhead < n)
               prefetchInt8(qb, pos[k + kAhead].x, pos[k + kAhead].y, fb.width, fb.height);
-            slices[k].at<float>(y, x) =
+            slices[0][k].at<float>(y, x) =
                 bilinearScoreInt8(a, qb, pos[k].x, pos[k].y, fb.width, fb.height);
           }
           continue;
         }
         std::fill(a_state.begin(), a_state.end(), 0);
         labelExpansions(search, x, y, pos.data(), expansions.data());
+        // The copies nearest to each label's expansion, chosen before any label is scored so
+        // that the vectors a few labels ahead can be prefetched on the map they will be read
+        // from (as above). The rules' other copies are not prefetched: most labels have none.
         for (int k = 0; k < n; ++k) {
+          log_e[k] = logExpansion(expansions[k]);
+          nearest[k] = chooseLevelsLog(pa, pb, log_e[k]);
+        }
+        const auto prefetch = [&](int k) {
+          const LevelChoice& c = nearest[k];
+          if (c.b < 0) {
+            prefetchInt8(qb, pos[k].x, pos[k].y, fb.width, fb.height);
+          } else if (!qb_levels[c.b].data.empty()) {
+            const cv::Point2f q = pb.toLevel(c.b, pos[k]);
+            const FeatureMap& level = *pb.levels[c.b].features;
+            prefetchInt8(qb_levels[c.b], q.x, q.y, level.width, level.height);
+          }
+        };
+        constexpr int kAhead = 4;
+        for (int k = 0; k < std::min(kAhead, n); ++k) prefetch(k);
+        for (int k = 0; k < n; ++k) {
+          if (k + kAhead < n) prefetch(k + kAhead);
           const auto score_on = [&](const LevelChoice& c) {
             float score = std::nanf("");
             const int lb = c.b, la = c.a;
@@ -424,7 +488,8 @@ void scoreInt8(const FeatureMap& fa, const FeatureMap& fb, const EpipolarSearch&
             }
             return score;
           };
-          slices[k].at<float>(y, x) = adaptiveScore(pa, pb, expansions[k], alt, score_on);
+          ruleScores(pa, pb, log_e[k], nearest[k], alts, score_on, rule_scratch, scores.data());
+          for (size_t v = 0; v < alts.size(); ++v) slices[v][k].at<float>(y, x) = scores[v];
         }
       }
     }
@@ -577,39 +642,13 @@ void aggregateScores(cv::Mat& slice, const cv::Mat& mask, int iterations, int wi
   }
 }
 
-CostVolume buildEpipolarCostVolume(const FeatureMap& fa, const FeatureMap& fb,
-                                   const EpipolarSearch& search, const EpipolarCostOptions& o,
-                                   const std::vector<ScaledFeatures>& levels_a,
-                                   const std::vector<ScaledFeatures>& levels_b) {
-  const cv::Rect& roi = search.roi;
-  if (fa.dim != fb.dim || fa.empty() || fb.empty()) {
-    throw Error("buildEpipolarCostVolume: feature maps are empty or of different dimension");
-  }
-  if (roi.x < 0 || roi.y < 0 || roi.br().x > fa.width || roi.br().y > fa.height || roi.width <= 0 ||
-      roi.height <= 0) {
-    throw Error("buildEpipolarCostVolume: roi outside image A's features");
-  }
-  const int n = search.labels();
-  if (n <= 0) throw Error("buildEpipolarCostVolume: no labels");
-  // Planar scores (one roi-sized slice per label) for the window aggregation.
-  std::vector<cv::Mat> slices(n);
-  for (auto& s : slices) s = cv::Mat(roi.size(), CV_32F, cv::Scalar(std::nanf("")));
-  const Pyramid pa(fa, levels_a), pb(fb, levels_b);
-  if (!(o.alternative_level_exponent >= 0.f)) {
-    throw Error("buildEpipolarCostVolume: alternative_level_exponent must be >= 0");
-  }
-  if (o.int8) {
-    scoreInt8(fa, fb, search, pa, pb, o.alternative_level_exponent, slices);
-  } else {
-    scoreFloat(fa, fb, search, pa, pb, o.alternative_level_exponent, slices);
-  }
-  cv::parallel_for_(cv::Range(0, n), [&](const cv::Range& r) {
-    ScoreAggregationScratch scratch;
-    for (int k = r.start; k < r.end; ++k)
-      aggregateScores(slices[k], search.mask, o.aggregation_iterations, o.aggregation_window,
-                      scratch);
-  });
+namespace {
 
+// Costs from one rule's aggregated score slices.
+CostVolume costsFromScores(const std::vector<cv::Mat>& slices, const EpipolarSearch& search,
+                           const EpipolarCostOptions& o) {
+  const cv::Rect& roi = search.roi;
+  const int n = search.labels();
   CostVolume costs(roi.height, roi.width, n);
   costs.fill(static_cast<int16_t>(std::min(o.out_of_view_cost, o.max_cost)));
   // Row by row, label-major inside a row: the slices are read as rows rather than one value of
@@ -640,6 +679,67 @@ CostVolume buildEpipolarCostVolume(const FeatureMap& fa, const FeatureMap& fb,
     }
   });
   return costs;
+}
+
+}  // namespace
+
+CostVolume buildEpipolarCostVolume(const FeatureMap& fa, const FeatureMap& fb,
+                                   const EpipolarSearch& search, const EpipolarCostOptions& o,
+                                   const std::vector<ScaledFeatures>& levels_a,
+                                   const std::vector<ScaledFeatures>& levels_b) {
+  return std::move(buildEpipolarCostVolumes(fa, fb, search, o, {o.alternative_level_exponent},
+                                            levels_a, levels_b)
+                       .front());
+}
+
+std::vector<CostVolume> buildEpipolarCostVolumes(const FeatureMap& fa, const FeatureMap& fb,
+                                                 const EpipolarSearch& search,
+                                                 const EpipolarCostOptions& o,
+                                                 const std::vector<float>& rules,
+                                                 const std::vector<ScaledFeatures>& levels_a,
+                                                 const std::vector<ScaledFeatures>& levels_b) {
+  const cv::Rect& roi = search.roi;
+  if (fa.dim != fb.dim || fa.empty() || fb.empty()) {
+    throw Error("buildEpipolarCostVolume: feature maps are empty or of different dimension");
+  }
+  if (roi.x < 0 || roi.y < 0 || roi.br().x > fa.width || roi.br().y > fa.height || roi.width <= 0 ||
+      roi.height <= 0) {
+    throw Error("buildEpipolarCostVolume: roi outside image A's features");
+  }
+  const int n = search.labels();
+  if (n <= 0) throw Error("buildEpipolarCostVolume: no labels");
+  if (rules.empty()) throw Error("buildEpipolarCostVolumes: no rules");
+  for (const float a : rules) {
+    if (!(a >= 0.f))
+      throw Error("buildEpipolarCostVolume: alternative_level_exponent must be >= 0");
+  }
+  const Pyramid pa(fa, levels_a), pb(fb, levels_b);
+  // Without shrunk copies every rule scores the same copies: one volume serves them all.
+  const bool adaptive = !pa.levels.empty() || !pb.levels.empty();
+  const std::vector<float> alts = adaptive ? rules : std::vector<float>{0.f};
+  // Planar scores (one roi-sized slice per label and rule) for the window aggregation.
+  RuleSlices slices(alts.size(), std::vector<cv::Mat>(n));
+  for (auto& rule : slices)
+    for (auto& s : rule) s = cv::Mat(roi.size(), CV_32F, cv::Scalar(std::nanf("")));
+  if (o.int8) {
+    scoreInt8(fa, fb, search, pa, pb, alts, slices);
+  } else {
+    scoreFloat(fa, fb, search, pa, pb, alts, slices);
+  }
+  std::vector<CostVolume> volumes;
+  for (std::vector<cv::Mat>& rule : slices) {
+    cv::parallel_for_(cv::Range(0, n), [&](const cv::Range& r) {
+      ScoreAggregationScratch scratch;
+      for (int k = r.start; k < r.end; ++k)
+        aggregateScores(rule[k], search.mask, o.aggregation_iterations, o.aggregation_window,
+                        scratch);
+    });
+    volumes.push_back(costsFromScores(rule, search, o));
+    if (adaptive) rule = std::vector<cv::Mat>();  // this rule's scores are no longer needed
+  }
+  // (Converted again rather than copied: a copy would lose the volume's 64-byte alignment.)
+  while (volumes.size() < rules.size()) volumes.push_back(costsFromScores(slices[0], search, o));
+  return volumes;
 }
 
 }  // namespace semantic_flow

@@ -277,10 +277,63 @@ bool heldOutPrefersBackground(const Eigen::Matrix3d& background_F,
   return msac(background_F) <= msac(half.F) + margin * static_cast<double>(test1.size()) * thr2;
 }
 
+namespace {
+
+// An object's result from its SGM run with the left-right check (estimateObjectFlows): the
+// surviving labels as flow, the search and labels for the slanted planes, and the status text.
+void addSgmFlow(const BidirectionalSgmResult& both, const EpipolarSearch& search,
+                const cv::Rect& roi, bool scaled, bool two, bool walls, float median_g,
+                ObjectFlowResult& r) {
+  r.sgm_valid = both.sgm_valid;
+  const cv::Mat& kept = both.kept;
+  const LeftRightStats& stats = both.stats;
+  r.lr_kept = stats.kept();
+  for (int y = 0; y < roi.height; ++y) {
+    for (int x = 0; x < roi.width; ++x) {
+      const float l = kept.at<float>(y, x);
+      if (!(l >= 0) || !search.mask.at<uchar>(y, x)) continue;
+      const cv::Point2f q = search.position(x, y, l);
+      const int gx = x + roi.x, gy = y + roi.y;
+      r.flow.flow.at<cv::Vec2f>(gy, gx) = cv::Vec2f(q.x - gx, q.y - gy);
+      r.flow.valid.at<uchar>(gy, gx) = 255;
+    }
+  }
+  if (scaled) {
+    r.search = search;
+    r.kept_labels = kept.clone();
+    r.depth_sign = median_g >= 0 ? 1.0 : -1.0;
+  }
+  r.status = ObjectFlowStatus::kOk;
+  std::ostringstream text;
+  text << "ok: " << (r.background_F ? "background " : "") << (r.essential_F ? "essential " : "")
+       << (r.held_out_background ? "(held-out matches) " : "")
+       << (r.last_resort_background ? "(last resort: " + r.fit.reason + ") " : "") << "F from "
+       << r.fit.num_inliers << "/" << r.fit.num_matches << " matches, rms " << r.fit.inlier_rms_px
+       << " px; " << search.steps.size()
+       << (two ? " delta-scaled + wall-normalised"
+               : (walls ? " wall-normalised" : (scaled ? " delta-scaled" : "")))
+       << " labels [" << r.disparity_min << ", " << r.disparity_max << "] px; kept " << r.lr_kept
+       << "/" << r.sgm_valid << " after LR";
+  r.status_text = text.str();
+}
+
+}  // namespace
+
 ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, const cv::Mat& mask,
                                     const FlowField& confident, const Eigen::Matrix3d& K,
                                     int instance_id, const ObjectFlowOptions& o,
-                                    const ObjectFlowInputs& in, const ObjectFlowResult* geometry) {
+                                    const ObjectFlowInputs& in) {
+  return std::move(estimateObjectFlows(f1, f2, mask, confident, K, instance_id, o, in,
+                                       {o.cost.alternative_level_exponent})
+                       .front());
+}
+
+std::vector<ObjectFlowResult> estimateObjectFlows(const FeatureMap& f1, const FeatureMap& f2,
+                                                  const cv::Mat& mask, const FlowField& confident,
+                                                  const Eigen::Matrix3d& K, int instance_id,
+                                                  const ObjectFlowOptions& o,
+                                                  const ObjectFlowInputs& in,
+                                                  const std::vector<float>& rules) {
   const Eigen::Matrix3d& background_F = in.background_F;
   const auto t0 = std::chrono::steady_clock::now();
   const cv::Size size(f1.width, f1.height);
@@ -288,13 +341,21 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
       f2.width != f1.width || f2.height != f1.height) {
     throw Error("estimateObjectFlow: mask, matches and features must share the image size");
   }
+  if (rules.empty()) throw Error("estimateObjectFlows: no scale rules");
   ObjectFlowResult r;
   r.instance_id = instance_id;
   r.pixels = cv::countNonZero(mask);
   r.flow = FlowField(cv::Mat(size, CV_32FC2, cv::Scalar(0, 0)), cv::Mat::zeros(size, CV_8U));
+  // Every rule's result is this one until the costs differ: an empty mask or a fallback (no
+  // cost changes those) is the same for all rules. The time is shared out among the rules.
   auto finish = [&]() {
-    r.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-    return r;
+    r.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() /
+                static_cast<double>(rules.size());
+    std::vector<ObjectFlowResult> same(rules.size(), r);
+    for (size_t v = 1; v < same.size(); ++v) {  // own buffers
+      same[v].flow = FlowField(r.flow.flow.clone(), r.flow.valid.clone());
+    }
+    return same;
   };
   if (r.pixels == 0) {
     r.status_text = "empty mask";
@@ -313,23 +374,7 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
     }
   }
   r.confident_matches = static_cast<int>(p1.size());
-  if (geometry) {
-    if (geometry->instance_id != instance_id ||
-        geometry->confident_matches != r.confident_matches) {
-      throw Error("estimateObjectFlow: the reused geometry belongs to another object");
-    }
-    if (geometry->status == ObjectFlowStatus::kFallback) return *geometry;
-    if (geometry->fit.inliers.size() != p1.size()) {
-      throw Error("estimateObjectFlow: the reused geometry belongs to other matches");
-    }
-    r.fit = geometry->fit;
-    r.background_F = geometry->background_F;
-    r.held_out_background = geometry->held_out_background;
-    r.last_resort_background = geometry->last_resort_background;
-    r.essential_F = geometry->essential_F;
-  } else {
-    fitObjectF(p1, p2, K, background_F, o, in.intrinsics_known, r);
-  }
+  fitObjectF(p1, p2, K, background_F, o, in.intrinsics_known, r);
   if (!r.fit.ok() && !r.last_resort_background) {
     useNetworkMatches(r, mask, confident,
                       std::string(toString(r.fit.status)) + ": " + r.fit.reason);
@@ -387,46 +432,29 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& f1, const FeatureMap& f2, 
               two, o, &blo, &bhi);
     return s2;
   };
-  const BidirectionalSgmResult both =
-      sgmWithLeftRightCheck(f1, f2, search, make_backward, o.cost, o.sgm, o.lr_tolerance_px,
-                            o.backward_dilation_px, in.levels1, in.levels2);
-  r.sgm_valid = both.sgm_valid;
-  if (!both.backward_ran) {
+  const std::vector<BidirectionalSgmResult> runs =
+      sgmWithLeftRightCheckRules(f1, f2, search, make_backward, o.cost, rules, o.sgm,
+                                 o.lr_tolerance_px, o.backward_dilation_px, in.levels1, in.levels2);
+  if (!runs.front().backward_ran) {  // the same for every rule: they share one footprint
     r.status = ObjectFlowStatus::kOk;
     r.status_text = "ok (every SGM match left the image)";
-    return finish();
+    std::vector<ObjectFlowResult> results = finish();
+    for (size_t v = 0; v < runs.size(); ++v) results[v].sgm_valid = runs[v].sgm_valid;
+    return results;
   }
-  const cv::Mat& kept = both.kept;
-  const LeftRightStats& stats = both.stats;
-  r.lr_kept = stats.kept();
-  for (int y = 0; y < roi.height; ++y) {
-    for (int x = 0; x < roi.width; ++x) {
-      const float l = kept.at<float>(y, x);
-      if (!(l >= 0) || !search.mask.at<uchar>(y, x)) continue;
-      const cv::Point2f q = search.position(x, y, l);
-      const int gx = x + roi.x, gy = y + roi.y;
-      r.flow.flow.at<cv::Vec2f>(gy, gx) = cv::Vec2f(q.x - gx, q.y - gy);
-      r.flow.valid.at<uchar>(gy, gx) = 255;
-    }
+  // Up to here the rules share every step; from here each has its own result.
+  const ObjectFlowResult common = r;
+  std::vector<ObjectFlowResult> results;
+  for (const BidirectionalSgmResult& both : runs) {
+    r = common;
+    r.flow = FlowField(cv::Mat(size, CV_32FC2, cv::Scalar(0, 0)), cv::Mat::zeros(size, CV_8U));
+    addSgmFlow(both, search, roi, scaled, two, walls, median_g, r);
+    results.push_back(std::move(r));
   }
-  if (scaled) {
-    r.search = search;
-    r.kept_labels = kept.clone();
-    r.depth_sign = median_g >= 0 ? 1.0 : -1.0;
-  }
-  r.status = ObjectFlowStatus::kOk;
-  std::ostringstream text;
-  text << "ok: " << (r.background_F ? "background " : "") << (r.essential_F ? "essential " : "")
-       << (r.held_out_background ? "(held-out matches) " : "")
-       << (r.last_resort_background ? "(last resort: " + r.fit.reason + ") " : "") << "F from "
-       << r.fit.num_inliers << "/" << r.fit.num_matches << " matches, rms " << r.fit.inlier_rms_px
-       << " px; " << search.steps.size()
-       << (two ? " delta-scaled + wall-normalised"
-               : (walls ? " wall-normalised" : (scaled ? " delta-scaled" : "")))
-       << " labels [" << r.disparity_min << ", " << r.disparity_max << "] px; kept " << r.lr_kept
-       << "/" << r.sgm_valid << " after LR";
-  r.status_text = text.str();
-  return finish();
+  const double seconds =
+      std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  for (ObjectFlowResult& x : results) x.seconds = seconds / static_cast<double>(rules.size());
+  return results;
 }
 
 }  // namespace semantic_flow

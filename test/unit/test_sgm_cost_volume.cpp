@@ -13,6 +13,7 @@
 #include "semantic_flow/error.h"
 #include "semantic_flow/geometry/epipolar.h"
 #include "semantic_flow/geometry/epipolar_lines.h"
+#include "semantic_flow/sgm/bidirectional_sgm.h"
 #include "semantic_flow/sgm/epipolar_cost_volume.h"
 #include "semantic_flow/sgm/sgm_kernel.h"
 
@@ -197,6 +198,104 @@ TEST(EpipolarCostVolume, AlternativeExponentAlsoReadsTheCopyNearestToEToThePower
   EXPECT_GT(shareRight(buildEpipolarCostVolume(fa, fb, s, o, {}, lb), s, kScale - 1.0, sc.o), 95.0);
   o.alternative_level_exponent = -1.f;
   EXPECT_THROW(buildEpipolarCostVolume(fa, fb, s, o, {}, lb), Error);
+}
+
+// Several rules at once: each volume is the one its rule builds alone, in both paths, with
+// copies of both images (expansion and contraction labels) and without any (one volume for all).
+TEST(EpipolarCostVolume, SeveralRulesGiveEachRulesOwnVolume) {
+  const Scene sc;
+  const Texture a(sc.dim, 5), b(sc.dim, 6);
+  const auto same = [](const Eigen::Vector2d& p) { return p; };
+  const FeatureMap fa = sc.features(a, same), fb = sc.features(b, same);
+  const FeatureMap a1 = sc.shrunk(a, same, 1.15), b1 = sc.shrunk(b, same, 1.15);
+  const FeatureMap b2 = sc.shrunk(b, same, 1.32), b3 = sc.shrunk(b, same, 1.52);
+  const std::vector<ScaledFeatures> la = {{1.15, &a1}};
+  const std::vector<ScaledFeatures> lb = {{1.15, &b1}, {1.32, &b2}, {1.52, &b3}};
+  const EpipolarSearch s = search(sc, -1.0, -12.f, 30.f);  // contraction and expansion labels
+  const std::vector<float> rules = {0.f, 0.5f, 2.f, 2.f};
+  for (const bool int8 : {true, false}) {
+    EpipolarCostOptions o;
+    o.int8 = int8;
+    for (const bool with_levels : {true, false}) {
+      const std::vector<ScaledFeatures> none;
+      const auto& levels_a = with_levels ? la : none;
+      const auto& levels_b = with_levels ? lb : none;
+      const std::vector<CostVolume> all =
+          buildEpipolarCostVolumes(fa, fb, s, o, rules, levels_a, levels_b);
+      ASSERT_EQ(all.size(), rules.size());
+      for (size_t r = 0; r < rules.size(); ++r) {
+        o.alternative_level_exponent = rules[r];
+        const CostVolume alone = buildEpipolarCostVolume(fa, fb, s, o, levels_a, levels_b);
+        const CostDifference d = compareCosts(all[r], alone, s);
+        EXPECT_EQ(d.differ, 0) << "rule " << rules[r] << " int8 " << int8 << " levels "
+                               << with_levels;
+        EXPECT_GT(d.compared, 0);
+      }
+      o.alternative_level_exponent = 0.f;
+      // The rules differ where there are copies (else the test would not tell them apart).
+      if (with_levels) {
+        EXPECT_GT(compareCosts(all[0], all[2], s).differ, 0);
+      }
+    }
+  }
+  EXPECT_THROW(buildEpipolarCostVolumes(fa, fb, s, {}, {}, {}, lb), Error);
+  EXPECT_THROW(buildEpipolarCostVolumes(fa, fb, s, {}, {0.f, -1.f}, {}, lb), Error);
+}
+
+// sgmWithLeftRightCheckRules: each rule's forward SGM is the one its rule runs alone, and the one
+// backward search covers the union of the rules' forward footprints (with a single rule, its own:
+// then the result is sgmWithLeftRightCheck's).
+TEST(BidirectionalSgm, RulesShareOneBackwardSearchOverTheUnionOfTheirFootprints) {
+  const Scene sc;
+  const Texture a(sc.dim, 7);
+  // Image B is image A magnified by kScale about o; its copies show A's texture at their scale.
+  const auto b_to_a = [&](const Eigen::Vector2d& X) -> Eigen::Vector2d {
+    return sc.o + (X - sc.o) / kScale;
+  };
+  const auto same = [](const Eigen::Vector2d& p) { return p; };
+  const FeatureMap fa = sc.features(a, same), fb = sc.features(a, b_to_a);
+  const FeatureMap b1 = sc.shrunk(a, b_to_a, 1.15), b2 = sc.shrunk(a, b_to_a, 1.69);
+  const FeatureMap a1 = sc.shrunk(a, same, 1.15);
+  const std::vector<ScaledFeatures> l1 = {{1.15, &a1}}, l2 = {{1.15, &b1}, {1.69, &b2}};
+  const EpipolarSearch fwd = search(sc, -1.0, 0.f, 30.f);
+  std::vector<cv::Mat> footprints;  // every backward search's, in call order
+  const Eigen::Matrix3d F =
+      fundamentalFromMotion(sc.K, Eigen::Matrix3d::Identity(), Eigen::Vector3d(0, 0, -1.0));
+  const auto make_backward = [&](const cv::Mat& footprint) {
+    footprints.push_back(footprint.clone());
+    const EpipolarLineField back(F.transpose(), sc.size, sc.K, footprint);
+    const cv::Rect roi = cv::boundingRect(footprint);
+    std::vector<float> steps;
+    for (float d = -30.f; d <= 30.f; d += 1.f) steps.push_back(d);
+    return makeEpipolarSearch(back, roi, footprint(roi), steps, false);
+  };
+  EpipolarCostOptions cost;
+  const SgmParams sgm;
+  const std::vector<float> rules = {0.f, 2.f};
+  const std::vector<BidirectionalSgmResult> both =
+      sgmWithLeftRightCheckRules(fa, fb, fwd, make_backward, cost, rules, sgm, 1.f, 2, l1, l2);
+  ASSERT_EQ(both.size(), rules.size());
+  ASSERT_EQ(footprints.size(), 1u);
+  const cv::Mat shared = footprints.front();
+  cv::Mat united = cv::Mat::zeros(shared.size(), CV_8U);
+  for (size_t r = 0; r < rules.size(); ++r) {
+    cost.alternative_level_exponent = rules[r];
+    const BidirectionalSgmResult alone =
+        sgmWithLeftRightCheck(fa, fb, fwd, make_backward, cost, sgm, 1.f, 2, l1, l2);
+    united |= footprints.back();
+    EXPECT_EQ(cv::norm(both[r].forward.subpixel, alone.forward.subpixel, cv::NORM_INF), 0.0);
+    EXPECT_EQ(both[r].sgm_valid, alone.sgm_valid);
+    EXPECT_TRUE(both[r].backward_ran);
+    EXPECT_GT(both[r].stats.kept(), 0);
+    // One rule alone: its own footprint, and sgmWithLeftRightCheck's result.
+    const std::vector<BidirectionalSgmResult> one = sgmWithLeftRightCheckRules(
+        fa, fb, fwd, make_backward, cost, {rules[r]}, sgm, 1.f, 2, l1, l2);
+    EXPECT_EQ(cv::norm(footprints.back(), footprints[footprints.size() - 2], cv::NORM_INF), 0.0);
+    EXPECT_EQ(cv::norm(one.front().kept, alone.kept, cv::NORM_INF), 0.0);
+  }
+  EXPECT_EQ(cv::norm(shared, united, cv::NORM_INF), 0.0);
+  // The rules' footprints differ here, so the union is more than either (else this proves little).
+  EXPECT_GT(cv::countNonZero(shared), cv::countNonZero(footprints[1]));
 }
 
 TEST(EpipolarCostVolume, ContractionReadsTheShrunkCopyOfImageA) {

@@ -171,33 +171,38 @@ TEST(ObjectFlow, TooFewConfidentMatchesFallsBackToTheNetworkMatches) {
   EXPECT_EQ(cv::countNonZero(r.flow.valid), cv::countNonZero(few.valid));
 }
 
-// A run with other costs that reuses an earlier run's F gives what a fresh run gives; a
-// fallback is returned as it is, and another object's geometry is refused.
-TEST(ObjectFlow, ReusedGeometryGivesTheFreshResult) {
+// estimateObjectFlows: one result per scale rule, each with the one F fit. Without shrunk copies
+// the rules cannot differ, so each result is estimateObjectFlow's; a fallback is every rule's,
+// in buffers of its own.
+TEST(ObjectFlow, SeveralScaleRulesShareOneFit) {
   const PlaneScene s(sf::RigidMotion(sf::rotationY(0.02), Eigen::Vector3d(0.1, 0.0, -1.5)));
   const sf::FeatureMap f1 = s.features(false), f2 = s.features(true);
   const sf::FlowField m = s.matches(3, 0.2);
-  const sf::ObjectFlowResult first = sf::estimateObjectFlow(f1, f2, s.mask(), m, s.K, 7);
-  ASSERT_EQ(first.status, sf::ObjectFlowStatus::kOk) << first.status_text;
-  sf::ObjectFlowOptions other;
-  other.cost.cost_per_score = 16.f;  // other costs, the same F options
-  const sf::ObjectFlowResult fresh = sf::estimateObjectFlow(f1, f2, s.mask(), m, s.K, 7, other);
-  const sf::ObjectFlowResult reused =
-      sf::estimateObjectFlow(f1, f2, s.mask(), m, s.K, 7, other, {}, &first);
-  EXPECT_EQ(reused.status, fresh.status);
-  EXPECT_EQ(reused.status_text, fresh.status_text);
-  EXPECT_EQ((reused.fit.F - fresh.fit.F).norm(), 0.0);
-  EXPECT_EQ(cv::norm(reused.flow.flow, fresh.flow.flow, cv::NORM_INF), 0.0);
-  EXPECT_EQ(cv::norm(reused.flow.valid, fresh.flow.valid, cv::NORM_INF), 0.0);
-  EXPECT_THROW(sf::estimateObjectFlow(f1, f2, s.mask(), m, s.K, 8, other, {}, &first), sf::Error);
+  const sf::ObjectFlowResult alone = sf::estimateObjectFlow(f1, f2, s.mask(), m, s.K, 7);
+  ASSERT_EQ(alone.status, sf::ObjectFlowStatus::kOk) << alone.status_text;
+  const std::vector<sf::ObjectFlowResult> rules =
+      sf::estimateObjectFlows(f1, f2, s.mask(), m, s.K, 7, {}, {}, {0.f, 2.f});
+  ASSERT_EQ(rules.size(), 2u);
+  for (const sf::ObjectFlowResult& r : rules) {
+    EXPECT_EQ(r.status, alone.status);
+    EXPECT_EQ(r.status_text, alone.status_text);
+    EXPECT_EQ((r.fit.F - alone.fit.F).norm(), 0.0);
+    EXPECT_EQ(cv::norm(r.flow.flow, alone.flow.flow, cv::NORM_INF), 0.0);
+    EXPECT_EQ(cv::norm(r.flow.valid, alone.flow.valid, cv::NORM_INF), 0.0);
+    EXPECT_EQ(cv::norm(r.kept_labels, alone.kept_labels, cv::NORM_INF), 0.0);
+  }
+  EXPECT_NE(rules[0].flow.flow.data, rules[1].flow.flow.data);
 
   const sf::FlowField few = s.matches(25, 0.0);
-  const sf::ObjectFlowResult fallback = sf::estimateObjectFlow(f1, f2, s.mask(), few, s.K, 3);
-  ASSERT_EQ(fallback.status, sf::ObjectFlowStatus::kFallback);
-  const sf::ObjectFlowResult again =
-      sf::estimateObjectFlow(f1, f2, s.mask(), few, s.K, 3, other, {}, &fallback);
-  EXPECT_EQ(again.status, sf::ObjectFlowStatus::kFallback);
-  EXPECT_EQ(cv::norm(again.flow.valid, fallback.flow.valid, cv::NORM_INF), 0.0);
+  const std::vector<sf::ObjectFlowResult> fallback =
+      sf::estimateObjectFlows(f1, f2, s.mask(), few, s.K, 3, {}, {}, {0.f, 0.5f, 2.f});
+  ASSERT_EQ(fallback.size(), 3u);
+  for (const sf::ObjectFlowResult& r : fallback) {
+    EXPECT_EQ(r.status, sf::ObjectFlowStatus::kFallback);
+    EXPECT_EQ(cv::norm(r.flow.valid, fallback[0].flow.valid, cv::NORM_INF), 0.0);
+  }
+  EXPECT_NE(fallback[0].flow.valid.data, fallback[2].flow.valid.data);
+  EXPECT_THROW(sf::estimateObjectFlows(f1, f2, s.mask(), m, s.K, 7, {}, {}, {}), sf::Error);
 }
 
 TEST(ObjectFlow, EmptyMaskAndBadSizes) {

@@ -45,4 +45,17 @@ BidirectionalSgmResult sgmWithLeftRightCheck(
     int backward_dilation_px, const std::vector<ScaledFeatures>& levels1 = {},
     const std::vector<ScaledFeatures>& levels2 = {});
 
+// The same for several cost rules at once (EpipolarCostOptions::alternative_level_exponent =
+// rules[r] for result r; the other cost options are shared): the forward and the backward scores
+// are computed once for all rules (buildEpipolarCostVolumes), and the one backward search covers
+// the union of the rules' forward footprints. With one rule this is sgmWithLeftRightCheck. The
+// seconds of each result are the shared steps' time divided by the number of rules.
+std::vector<BidirectionalSgmResult> sgmWithLeftRightCheckRules(
+    const FeatureMap& features1, const FeatureMap& features2, const EpipolarSearch& forward,
+    const std::function<EpipolarSearch(const cv::Mat& footprint2)>& make_backward,
+    const EpipolarCostOptions& cost, const std::vector<float>& rules, const SgmParams& sgm,
+    float lr_tolerance_px, int backward_dilation_px,
+    const std::vector<ScaledFeatures>& levels1 = {},
+    const std::vector<ScaledFeatures>& levels2 = {});
+
 }  // namespace semantic_flow

@@ -136,4 +136,18 @@ CostVolume buildEpipolarCostVolume(const FeatureMap& features_a, const FeatureMa
                                    const std::vector<ScaledFeatures>& levels_a = {},
                                    const std::vector<ScaledFeatures>& levels_b = {});
 
+// buildEpipolarCostVolume for several rules at once: volume r equals the one built with
+// options.alternative_level_exponent = rules[r]. Each label's score on each pair of copies is
+// computed once for all the rules that read it (they share the copies nearest to the label's
+// expansion), so three rules cost about twice one, not three times (FlowPipeline's scale rules).
+// The rules' score slices are held together while they are scored: memory grows with the
+// number of rules. Throws Error as buildEpipolarCostVolume does, and on an empty rule list.
+std::vector<CostVolume> buildEpipolarCostVolumes(const FeatureMap& features_a,
+                                                 const FeatureMap& features_b,
+                                                 const EpipolarSearch& search,
+                                                 const EpipolarCostOptions& options,
+                                                 const std::vector<float>& rules,
+                                                 const std::vector<ScaledFeatures>& levels_a = {},
+                                                 const std::vector<ScaledFeatures>& levels_b = {});
+
 }  // namespace semantic_flow

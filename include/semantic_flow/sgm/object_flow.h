@@ -184,17 +184,27 @@ struct ObjectFlowInputs {
 // `mask`: CV_8U image-sized, the object's pixels in image 1. `confident`: the matcher's
 // confident matches (FlowField, valid where confident) for the whole image. `features1/2`:
 // full-image features of both frames. `K`: intrinsics (assumedIntrinsics(size) when unknown).
-// `geometry` (optional): this function's result for the same mask, matches, K, instance id and
-// F options, computed with other costs (FlowPipeline's scale rules): its choice of F (fit,
-// background_F, essential_F, held_out_background, last_resort_background) is reused rather than
-// refitted, and a fallback to the network's matches, which no cost changes, is returned as it
-// is. The result equals a fresh call's.
 ObjectFlowResult estimateObjectFlow(const FeatureMap& features1, const FeatureMap& features2,
                                     const cv::Mat& mask, const FlowField& confident,
                                     const Eigen::Matrix3d& K, int instance_id,
                                     const ObjectFlowOptions& options = ObjectFlowOptions(),
-                                    const ObjectFlowInputs& inputs = ObjectFlowInputs(),
-                                    const ObjectFlowResult* geometry = nullptr);
+                                    const ObjectFlowInputs& inputs = ObjectFlowInputs());
+
+// estimateObjectFlow under several scale rules at once (FlowPipeline's object_scale_rules):
+// result r is the object's flow with options.cost.alternative_level_exponent = rules[r]. The
+// rules change only the costs, so the F fit, the searches and each label's score on each pair
+// of copies are computed once for all of them (sgmWithLeftRightCheckRules: the backward search
+// covers the union of the rules' forward footprints); SGM, the left-right check and the flow
+// are per rule. A result that no cost changes (an empty mask, a fallback to the network's
+// matches) is the same for every rule. `seconds` is the shared time divided among the rules.
+// Throws Error as estimateObjectFlow does, and on an empty rule list.
+std::vector<ObjectFlowResult> estimateObjectFlows(const FeatureMap& features1,
+                                                  const FeatureMap& features2, const cv::Mat& mask,
+                                                  const FlowField& confident,
+                                                  const Eigen::Matrix3d& K, int instance_id,
+                                                  const ObjectFlowOptions& options,
+                                                  const ObjectFlowInputs& inputs,
+                                                  const std::vector<float>& rules);
 
 // The disparity labels for a range [lo, hi] (pixels): 1 px steps, or max_labels evenly spaced.
 std::vector<float> disparitySteps(float lo, float hi, int max_labels);
