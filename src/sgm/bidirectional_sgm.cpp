@@ -66,7 +66,7 @@ std::vector<BidirectionalSgmResult> sgmWithLeftRightCheckRules(
     r.kept = cv::Mat(fwd.roi.size(), CV_32F, cv::Scalar(kSgmInvalidLabel));
     footprint |= forwardFootprint(fwd, r.forward.subpixel, size2, backward_dilation_px);
   }
-  const double forward_seconds = since(t0) / static_cast<double>(rules.size());
+  const double forward_seconds = since(t0);
   for (BidirectionalSgmResult& r : rs) r.seconds_forward = forward_seconds;
   if (cv::countNonZero(footprint) == 0) return rs;
   // One backward search over where any rule's forward winners landed, so that its scores too
@@ -81,7 +81,7 @@ std::vector<BidirectionalSgmResult> sgmWithLeftRightCheckRules(
     backward[v] = CostVolume();
     r.backward_ran = true;
   }
-  const double backward_seconds = since(t0) / static_cast<double>(rules.size());
+  const double backward_seconds = since(t0);
 
   t0 = std::chrono::steady_clock::now();
   // The check works in roi coordinates of both searches.
@@ -99,7 +99,7 @@ std::vector<BidirectionalSgmResult> sgmWithLeftRightCheckRules(
     r.kept =
         leftRightCheck(r.forward.subpixel, r.backward.subpixel, mapping, lr_tolerance_px, &r.stats);
   }
-  const double check_seconds = since(t0) / static_cast<double>(rules.size());
+  const double check_seconds = since(t0);
   for (BidirectionalSgmResult& r : rs) r.seconds_check = check_seconds;
   return rs;
 }

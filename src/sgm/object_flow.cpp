@@ -347,10 +347,9 @@ std::vector<ObjectFlowResult> estimateObjectFlows(const FeatureMap& f1, const Fe
   r.pixels = cv::countNonZero(mask);
   r.flow = FlowField(cv::Mat(size, CV_32FC2, cv::Scalar(0, 0)), cv::Mat::zeros(size, CV_8U));
   // Every rule's result is this one until the costs differ: an empty mask or a fallback (no
-  // cost changes those) is the same for all rules. The time is shared out among the rules.
+  // cost changes those) is the same for all rules.
   auto finish = [&]() {
-    r.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() /
-                static_cast<double>(rules.size());
+    r.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     std::vector<ObjectFlowResult> same(rules.size(), r);
     for (size_t v = 1; v < same.size(); ++v) {  // own buffers
       same[v].flow = FlowField(r.flow.flow.clone(), r.flow.valid.clone());
@@ -453,7 +452,7 @@ std::vector<ObjectFlowResult> estimateObjectFlows(const FeatureMap& f1, const Fe
   }
   const double seconds =
       std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  for (ObjectFlowResult& x : results) x.seconds = seconds / static_cast<double>(rules.size());
+  for (ObjectFlowResult& x : results) x.seconds = seconds;
   return results;
 }
 

@@ -48,8 +48,8 @@ BidirectionalSgmResult sgmWithLeftRightCheck(
 // The same for several cost rules at once (EpipolarCostOptions::alternative_level_exponent =
 // rules[r] for result r; the other cost options are shared): the forward and the backward scores
 // are computed once for all rules (buildEpipolarCostVolumes), and the one backward search covers
-// the union of the rules' forward footprints. With one rule this is sgmWithLeftRightCheck. The
-// seconds of each result are the shared steps' time divided by the number of rules.
+// the union of the rules' forward footprints. With one rule this is sgmWithLeftRightCheck. Every
+// result's seconds are those of the shared steps (all rules together).
 std::vector<BidirectionalSgmResult> sgmWithLeftRightCheckRules(
     const FeatureMap& features1, const FeatureMap& features2, const EpipolarSearch& forward,
     const std::function<EpipolarSearch(const cv::Mat& footprint2)>& make_backward,

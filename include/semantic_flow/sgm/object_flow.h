@@ -196,7 +196,8 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& features1, const FeatureMa
 // of copies are computed once for all of them (sgmWithLeftRightCheckRules: the backward search
 // covers the union of the rules' forward footprints); SGM, the left-right check and the flow
 // are per rule. A result that no cost changes (an empty mask, a fallback to the network's
-// matches) is the same for every rule. `seconds` is the shared time divided among the rules.
+// matches) is the same for every rule. Every result's `seconds` is the object's whole time, all
+// rules together.
 // Throws Error as estimateObjectFlow does, and on an empty rule list.
 std::vector<ObjectFlowResult> estimateObjectFlows(const FeatureMap& features1,
                                                   const FeatureMap& features2, const cv::Mat& mask,
