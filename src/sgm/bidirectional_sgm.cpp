@@ -58,26 +58,39 @@ std::vector<BidirectionalSgmResult> sgmWithLeftRightCheckRules(
       buildEpipolarCostVolumes(f1, f2, fwd, cost, rules, levels1, levels2);
   const cv::Size size2(f2.width, f2.height);
   cv::Mat footprint = cv::Mat::zeros(size2, CV_8U);
+  std::vector<cv::Mat> own(rules.size());  // each rule's footprint
   for (size_t v = 0; v < rules.size(); ++v) {
     BidirectionalSgmResult& r = rs[v];
     r.forward = semiGlobalMatching(forward[v], fwd.mask, sgm);
     forward[v] = CostVolume();  // SGM is done with it
     r.sgm_valid = cv::countNonZero(r.forward.label >= 0);
     r.kept = cv::Mat(fwd.roi.size(), CV_32F, cv::Scalar(kSgmInvalidLabel));
-    footprint |= forwardFootprint(fwd, r.forward.subpixel, size2, backward_dilation_px);
+    own[v] = forwardFootprint(fwd, r.forward.subpixel, size2, backward_dilation_px);
+    footprint |= own[v];
   }
   const double forward_seconds = since(t0);
   for (BidirectionalSgmResult& r : rs) r.seconds_forward = forward_seconds;
   if (cv::countNonZero(footprint) == 0) return rs;
   // One backward search over where any rule's forward winners landed, so that its scores too
-  // are shared; with one rule it is that rule's own footprint.
+  // are shared; with one rule it is that rule's own footprint. Its line geometry (the rotation
+  // fit, the label range) comes from the union.
   t0 = std::chrono::steady_clock::now();
   const EpipolarSearch bwd = make_backward(footprint);
+  // Each rule's backward SGM (and the aggregation of its costs) still covers its own footprint
+  // only: the union search shares the line geometry and the scores, not the SGM's region.
+  // Validation and test sets (sf_run --scale 0.5, Fl-fg occ; val24 / val12b / syn6 / H4 / the
+  // drive): the union as every rule's region 15.65 / 19.27 / 21.15 / 22.16 / 16.54, each rule's
+  // own footprint 14.95 / 19.80 / 20.25 / 21.50 / 16.62 (the twenty-third session's separate
+  // searches: 15.43 / 19.97 / 20.80 / 21.80 / 16.56).
+  std::vector<cv::Mat> masks;
+  if (rules.size() > 1) {
+    for (const cv::Mat& m : own) masks.push_back(m(bwd.roi) & bwd.mask);
+  }
   std::vector<CostVolume> backward =
-      buildEpipolarCostVolumes(f2, f1, bwd, cost, rules, levels2, levels1);
+      buildEpipolarCostVolumes(f2, f1, bwd, cost, rules, levels2, levels1, masks);
   for (size_t v = 0; v < rules.size(); ++v) {
     BidirectionalSgmResult& r = rs[v];
-    r.backward = semiGlobalMatching(backward[v], bwd.mask, sgm);
+    r.backward = semiGlobalMatching(backward[v], masks.empty() ? bwd.mask : masks[v], sgm);
     backward[v] = CostVolume();
     r.backward_ran = true;
   }

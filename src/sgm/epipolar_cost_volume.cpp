@@ -644,9 +644,9 @@ void aggregateScores(cv::Mat& slice, const cv::Mat& mask, int iterations, int wi
 
 namespace {
 
-// Costs from one rule's aggregated score slices.
+// Costs from one rule's aggregated score slices over the pixels of `mask` (roi-sized).
 CostVolume costsFromScores(const std::vector<cv::Mat>& slices, const EpipolarSearch& search,
-                           const EpipolarCostOptions& o) {
+                           const cv::Mat& mask, const EpipolarCostOptions& o) {
   const cv::Rect& roi = search.roi;
   const int n = search.labels();
   CostVolume costs(roi.height, roi.width, n);
@@ -658,7 +658,7 @@ CostVolume costsFromScores(const std::vector<cv::Mat>& slices, const EpipolarSea
     std::vector<float> best(roi.width);
     const float max_cost = static_cast<float>(o.max_cost);
     for (int y = r.start; y < r.end; ++y) {
-      const uchar* m = search.mask.ptr<uchar>(y);
+      const uchar* m = mask.ptr<uchar>(y);
       for (int k = 0; k < n; ++k) rows[k] = slices[k].ptr<float>(y);
       std::fill(best.begin(), best.end(), -std::numeric_limits<float>::infinity());
       for (int k = 0; k < n; ++k) {
@@ -697,7 +697,8 @@ std::vector<CostVolume> buildEpipolarCostVolumes(const FeatureMap& fa, const Fea
                                                  const EpipolarCostOptions& o,
                                                  const std::vector<float>& rules,
                                                  const std::vector<ScaledFeatures>& levels_a,
-                                                 const std::vector<ScaledFeatures>& levels_b) {
+                                                 const std::vector<ScaledFeatures>& levels_b,
+                                                 const std::vector<cv::Mat>& rule_masks) {
   const cv::Rect& roi = search.roi;
   if (fa.dim != fb.dim || fa.empty() || fb.empty()) {
     throw Error("buildEpipolarCostVolume: feature maps are empty or of different dimension");
@@ -709,6 +710,19 @@ std::vector<CostVolume> buildEpipolarCostVolumes(const FeatureMap& fa, const Fea
   const int n = search.labels();
   if (n <= 0) throw Error("buildEpipolarCostVolume: no labels");
   if (rules.empty()) throw Error("buildEpipolarCostVolumes: no rules");
+  if (!rule_masks.empty() && rule_masks.size() != rules.size()) {
+    throw Error("buildEpipolarCostVolumes: one mask per rule, or none");
+  }
+  for (const cv::Mat& m : rule_masks) {
+    if (m.size() != roi.size() || m.type() != CV_8UC1 || cv::countNonZero(m & ~search.mask) > 0) {
+      throw Error(
+          "buildEpipolarCostVolumes: a rule's mask must be CV_8U of the roi's size and "
+          "within the search's mask");
+    }
+  }
+  const auto mask_of = [&](size_t r) -> const cv::Mat& {
+    return rule_masks.empty() ? search.mask : rule_masks[r];
+  };
   for (const float a : rules) {
     if (!(a >= 0.f))
       throw Error("buildEpipolarCostVolume: alternative_level_exponent must be >= 0");
@@ -726,19 +740,30 @@ std::vector<CostVolume> buildEpipolarCostVolumes(const FeatureMap& fa, const Fea
   } else {
     scoreFloat(fa, fb, search, pa, pb, alts, slices);
   }
+  // Without copies but with a mask per rule, each rule aggregates its own copy of the scores.
+  if (!adaptive && !rule_masks.empty()) {
+    for (size_t v = 1; v < rules.size(); ++v) {
+      std::vector<cv::Mat> copy(n);
+      for (int k = 0; k < n; ++k) copy[k] = slices[0][k].clone();
+      slices.push_back(std::move(copy));
+    }
+  }
   std::vector<CostVolume> volumes;
-  for (std::vector<cv::Mat>& rule : slices) {
+  for (size_t v = 0; v < slices.size(); ++v) {
+    std::vector<cv::Mat>& rule = slices[v];
+    const cv::Mat& mask = mask_of(v);
     cv::parallel_for_(cv::Range(0, n), [&](const cv::Range& r) {
       ScoreAggregationScratch scratch;
       for (int k = r.start; k < r.end; ++k)
-        aggregateScores(rule[k], search.mask, o.aggregation_iterations, o.aggregation_window,
-                        scratch);
+        aggregateScores(rule[k], mask, o.aggregation_iterations, o.aggregation_window, scratch);
     });
-    volumes.push_back(costsFromScores(rule, search, o));
-    if (adaptive) rule = std::vector<cv::Mat>();  // this rule's scores are no longer needed
+    volumes.push_back(costsFromScores(rule, search, mask, o));
+    if (adaptive || !rule_masks.empty()) rule = std::vector<cv::Mat>();  // no longer needed
   }
   // (Converted again rather than copied: a copy would lose the volume's 64-byte alignment.)
-  while (volumes.size() < rules.size()) volumes.push_back(costsFromScores(slices[0], search, o));
+  while (volumes.size() < rules.size()) {
+    volumes.push_back(costsFromScores(slices[0], search, search.mask, o));
+  }
   return volumes;
 }
 

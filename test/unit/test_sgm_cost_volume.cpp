@@ -296,6 +296,43 @@ TEST(BidirectionalSgm, RulesShareOneBackwardSearchOverTheUnionOfTheirFootprints)
   EXPECT_EQ(cv::norm(shared, united, cv::NORM_INF), 0.0);
   // The rules' footprints differ here, so the union is more than either (else this proves little).
   EXPECT_GT(cv::countNonZero(shared), cv::countNonZero(footprints[1]));
+  // Each rule's backward SGM covers its own footprint only (footprints[1 + 2 r]: its run alone).
+  const cv::Rect roi = cv::boundingRect(shared);
+  for (size_t r = 0; r < rules.size(); ++r) {
+    const cv::Mat outside = ~footprints[1 + 2 * r](roi) & shared(roi);
+    ASSERT_GT(cv::countNonZero(outside), 0);
+    EXPECT_EQ(cv::countNonZero((both[r].backward.subpixel >= 0) & outside), 0);
+    EXPECT_GT(cv::countNonZero(both[r].backward.subpixel >= 0), 0);
+  }
+}
+
+// rule_masks: each rule's volume is the one of the same search restricted to its mask.
+TEST(EpipolarCostVolume, RuleMasksRestrictEachRuleToItsPixels) {
+  const Scene sc;
+  const Texture a(sc.dim, 8), b(sc.dim, 9);
+  const auto same = [](const Eigen::Vector2d& p) { return p; };
+  const FeatureMap fa = sc.features(a, same), fb = sc.features(b, same);
+  const FeatureMap b1 = sc.shrunk(b, same, 1.15), b2 = sc.shrunk(b, same, 1.52);
+  const std::vector<ScaledFeatures> lb = {{1.15, &b1}, {1.52, &b2}};
+  const EpipolarSearch s = search(sc, -1.0, 0.f, 25.f);
+  // Rule 0 on the left part of the search, rule 2 on a band across it.
+  cv::Mat left = s.mask.clone(), band = s.mask.clone();
+  left(cv::Rect(s.roi.width / 2, 0, s.roi.width - s.roi.width / 2, s.roi.height)).setTo(0);
+  band(cv::Rect(0, 0, s.roi.width, s.roi.height / 3)).setTo(0);
+  const std::vector<float> rules = {0.f, 2.f};
+  EpipolarCostOptions o;
+  const std::vector<CostVolume> all =
+      buildEpipolarCostVolumes(fa, fb, s, o, rules, {}, lb, {left, band});
+  const cv::Mat masks[2] = {left, band};
+  for (size_t r = 0; r < rules.size(); ++r) {
+    EpipolarSearch restricted = s;
+    restricted.mask = masks[r];
+    o.alternative_level_exponent = rules[r];
+    const CostVolume alone = buildEpipolarCostVolume(fa, fb, restricted, o, {}, lb);
+    EXPECT_EQ(compareCosts(all[r], alone, s).differ, 0) << "rule " << rules[r];
+  }
+  EXPECT_THROW(buildEpipolarCostVolumes(fa, fb, s, o, rules, {}, lb, {left}), Error);
+  EXPECT_THROW(buildEpipolarCostVolumes(fa, fb, s, o, rules, {}, lb, {left, ~s.mask}), Error);
 }
 
 TEST(EpipolarCostVolume, ContractionReadsTheShrunkCopyOfImageA) {

@@ -47,9 +47,11 @@ BidirectionalSgmResult sgmWithLeftRightCheck(
 
 // The same for several cost rules at once (EpipolarCostOptions::alternative_level_exponent =
 // rules[r] for result r; the other cost options are shared): the forward and the backward scores
-// are computed once for all rules (buildEpipolarCostVolumes), and the one backward search covers
-// the union of the rules' forward footprints. With one rule this is sgmWithLeftRightCheck. Every
-// result's seconds are those of the shared steps (all rules together).
+// are computed once for all rules (buildEpipolarCostVolumes): the one backward search (its
+// line geometry and labels from make_backward) covers the union of the rules' forward
+// footprints, while each rule's backward costs are aggregated and its SGM runs over its own
+// footprint. With one rule this is sgmWithLeftRightCheck. Every result's seconds are those of
+// the shared steps (all rules together).
 std::vector<BidirectionalSgmResult> sgmWithLeftRightCheckRules(
     const FeatureMap& features1, const FeatureMap& features2, const EpipolarSearch& forward,
     const std::function<EpipolarSearch(const cv::Mat& footprint2)>& make_backward,

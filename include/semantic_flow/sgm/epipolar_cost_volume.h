@@ -141,13 +141,15 @@ CostVolume buildEpipolarCostVolume(const FeatureMap& features_a, const FeatureMa
 // computed once for all the rules that read it (they share the copies nearest to the label's
 // expansion), so three rules cost about twice one, not three times (FlowPipeline's scale rules).
 // The rules' score slices are held together while they are scored: memory grows with the
-// number of rules. Throws Error as buildEpipolarCostVolume does, and on an empty rule list.
-std::vector<CostVolume> buildEpipolarCostVolumes(const FeatureMap& features_a,
-                                                 const FeatureMap& features_b,
-                                                 const EpipolarSearch& search,
-                                                 const EpipolarCostOptions& options,
-                                                 const std::vector<float>& rules,
-                                                 const std::vector<ScaledFeatures>& levels_a = {},
-                                                 const std::vector<ScaledFeatures>& levels_b = {});
+// number of rules. `rule_masks` (optional; one per rule, roi-sized CV_8U within search.mask):
+// volume r is then the one of the same search restricted to rule_masks[r] (its aggregation
+// window sees those pixels only; the others keep the out-of-view cost), so that rules whose
+// searches differ only in their pixels share the scores. Throws Error as
+// buildEpipolarCostVolume does, on an empty rule list and on bad masks.
+std::vector<CostVolume> buildEpipolarCostVolumes(
+    const FeatureMap& features_a, const FeatureMap& features_b, const EpipolarSearch& search,
+    const EpipolarCostOptions& options, const std::vector<float>& rules,
+    const std::vector<ScaledFeatures>& levels_a = {},
+    const std::vector<ScaledFeatures>& levels_b = {}, const std::vector<cv::Mat>& rule_masks = {});
 
 }  // namespace semantic_flow

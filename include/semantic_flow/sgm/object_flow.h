@@ -193,12 +193,11 @@ ObjectFlowResult estimateObjectFlow(const FeatureMap& features1, const FeatureMa
 // estimateObjectFlow under several scale rules at once (FlowPipeline's object_scale_rules):
 // result r is the object's flow with options.cost.alternative_level_exponent = rules[r]. The
 // rules change only the costs, so the F fit, the searches and each label's score on each pair
-// of copies are computed once for all of them (sgmWithLeftRightCheckRules: the backward search
-// covers the union of the rules' forward footprints); SGM, the left-right check and the flow
-// are per rule. A result that no cost changes (an empty mask, a fallback to the network's
-// matches) is the same for every rule. Every result's `seconds` is the object's whole time, all
-// rules together.
-// Throws Error as estimateObjectFlow does, and on an empty rule list.
+// of copies are computed once for all of them (sgmWithLeftRightCheckRules: the backward search's
+// geometry comes from the union of the rules' forward footprints); SGM, the left-right check
+// and the flow are per rule. A result that no cost changes (an empty mask, a fallback to the
+// network's matches) is the same for every rule. Every result's `seconds` is the object's whole
+// time, all rules together. Throws Error as estimateObjectFlow does, and on an empty rule list.
 std::vector<ObjectFlowResult> estimateObjectFlows(const FeatureMap& features1,
                                                   const FeatureMap& features2, const cv::Mat& mask,
                                                   const FlowField& confident,
