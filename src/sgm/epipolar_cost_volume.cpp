@@ -728,7 +728,7 @@ std::vector<CostVolume> buildEpipolarCostVolumes(const FeatureMap& fa, const Fea
       throw Error("buildEpipolarCostVolume: alternative_level_exponent must be >= 0");
   }
   const Pyramid pa(fa, levels_a), pb(fb, levels_b);
-  // Without shrunk copies every rule scores the same copies: one volume serves them all.
+  // Without shrunk copies every rule scores the same copies: they are scored once.
   const bool adaptive = !pa.levels.empty() || !pb.levels.empty();
   const std::vector<float> alts = adaptive ? rules : std::vector<float>{0.f};
   // Planar scores (one roi-sized slice per label and rule) for the window aggregation.
@@ -740,13 +740,12 @@ std::vector<CostVolume> buildEpipolarCostVolumes(const FeatureMap& fa, const Fea
   } else {
     scoreFloat(fa, fb, search, pa, pb, alts, slices);
   }
-  // Without copies but with a mask per rule, each rule aggregates its own copy of the scores.
-  if (!adaptive && !rule_masks.empty()) {
-    for (size_t v = 1; v < rules.size(); ++v) {
-      std::vector<cv::Mat> copy(n);
-      for (int k = 0; k < n; ++k) copy[k] = slices[0][k].clone();
-      slices.push_back(std::move(copy));
-    }
+  // (Rules without copies to choose from all have the first one's scores: the product does not
+  // ask for several then, so they are simply duplicated.)
+  for (size_t v = slices.size(); v < rules.size(); ++v) {
+    std::vector<cv::Mat> copy(n);
+    for (int k = 0; k < n; ++k) copy[k] = slices[0][k].clone();
+    slices.push_back(std::move(copy));
   }
   std::vector<CostVolume> volumes;
   for (size_t v = 0; v < slices.size(); ++v) {
@@ -758,11 +757,7 @@ std::vector<CostVolume> buildEpipolarCostVolumes(const FeatureMap& fa, const Fea
         aggregateScores(rule[k], mask, o.aggregation_iterations, o.aggregation_window, scratch);
     });
     volumes.push_back(costsFromScores(rule, search, mask, o));
-    if (adaptive || !rule_masks.empty()) rule = std::vector<cv::Mat>();  // no longer needed
-  }
-  // (Converted again rather than copied: a copy would lose the volume's 64-byte alignment.)
-  while (volumes.size() < rules.size()) {
-    volumes.push_back(costsFromScores(slices[0], search, search.mask, o));
+    rule = std::vector<cv::Mat>();  // this rule's scores are no longer needed
   }
   return volumes;
 }
