@@ -65,11 +65,13 @@ struct PipelineOptions {
   // of both frames are also computed on copies shrunk by these factors when the pair has
   // instances. Empty = the plain costs.
   std::vector<double> object_scales = {1.15, 1.32, 1.52};
-  // With copies: the objects run once per rule (EpipolarCostOptions::
+  // With copies: the objects run under each rule (EpipolarCostOptions::
   // alternative_level_exponent: 0 = each label on the copy nearest to its expansion e only,
   // a > 0 = the better of the copies nearest to e and to e^a), and each object keeps the flow
   // whose census cost against image 2 is lowest (flow_selection.h; not in the paper). One rule
-  // (or none) = a single run, as before; each rule costs another objects stage.
+  // (or none) = a single run, as before. The rules share the F fit, the searches and the scores
+  // (estimateObjectFlows): three cost about 1.7 times one. These replace object.cost's own
+  // alternative_level_exponent, which the pipeline does not read.
   std::vector<double> object_scale_rules = {0.0, 0.5, 2.0};
   // Objects whose labels are delta-scaled (sgm/object_flow.h) go through the background's
   // slanted-plane stage over their mask (slantedPlaneFlow, with background.planes' options)
