@@ -568,24 +568,42 @@ namespace {
 // Box sums of a zero-padded plane: `padded` is (rows + 2 * pad) x (cols + 2 * pad) with zeros
 // around the data, `row_sums` a scratch plane of the same size; out(y, x) = the sum of the
 // window whose anchor is (left, left) (cv::boxFilter's centre), cols x rows.
+// The sums of one row's `cols` windows of `window` taps starting at in[x]. The paper's window of
+// 5 has its own loop: its five taps are added in one pass, in the same order as the general
+// loop adds them (so the same floats), instead of five read-modify-write passes over `out`.
+void windowSums(const float* in, int window, int cols, float* out) {
+  if (window == 5) {
+    for (int x = 0; x < cols; ++x) out[x] = in[x] + in[x + 1] + in[x + 2] + in[x + 3] + in[x + 4];
+    return;
+  }
+  for (int x = 0; x < cols; ++x) out[x] = in[x];
+  for (int t = 1; t < window; ++t)
+    for (int x = 0; x < cols; ++x) out[x] += in[x + t];
+}
+
+// The vertical form: out[x] = the sum over t of rows[t][x], t = 0 .. window - 1.
+void columnSums(const float* const* rows, int window, int cols, float* out) {
+  if (window == 5) {
+    const float *r0 = rows[0], *r1 = rows[1], *r2 = rows[2], *r3 = rows[3], *r4 = rows[4];
+    for (int x = 0; x < cols; ++x) out[x] = r0[x] + r1[x] + r2[x] + r3[x] + r4[x];
+    return;
+  }
+  for (int x = 0; x < cols; ++x) out[x] = rows[0][x];
+  for (int t = 1; t < window; ++t)
+    for (int x = 0; x < cols; ++x) out[x] += rows[t][x];
+}
+
 void paddedBoxSum(const cv::Mat& padded, int window, int pad, cv::Mat& row_sums, cv::Mat& out) {
   const int rows = padded.rows - 2 * pad, cols = padded.cols - 2 * pad;
   const int left = window / 2;  // taps x - left .. x - left + window - 1
-  // Horizontal: every padded row (the pad rows are zero and stay zero).
-  for (int y = 0; y < padded.rows; ++y) {
-    const float* in = padded.ptr<float>(y) + pad - left;
-    float* h = row_sums.ptr<float>(y);
-    for (int x = 0; x < cols; ++x) h[x] = 0.f;
-    for (int t = 0; t < window; ++t)
-      for (int x = 0; x < cols; ++x) h[x] += in[x + t];
+  // Horizontal: the padded rows the vertical pass reads (the pad rows are zero and stay zero).
+  for (int y = pad - left; y < pad - left + rows + window - 1; ++y) {
+    windowSums(padded.ptr<float>(y) + pad - left, window, cols, row_sums.ptr<float>(y));
   }
+  std::vector<const float*> taps(window);
   for (int y = 0; y < rows; ++y) {
-    float* o = out.ptr<float>(y);
-    for (int x = 0; x < cols; ++x) o[x] = 0.f;
-    for (int t = 0; t < window; ++t) {
-      const float* h = row_sums.ptr<float>(y + pad - left + t);
-      for (int x = 0; x < cols; ++x) o[x] += h[x];
-    }
+    for (int t = 0; t < window; ++t) taps[t] = row_sums.ptr<float>(y + pad - left + t);
+    columnSums(taps.data(), window, cols, out.ptr<float>(y));
   }
 }
 
