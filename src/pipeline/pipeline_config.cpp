@@ -227,10 +227,10 @@ void addPipelineArguments(CliArgs& args) {
               "paper's plain costs)",
               false, joinNumbers(d.object_scales))
       .option("object-scale-rules", "LIST",
-              "with object scales: one objects run per rule a (0 = each label on the copy "
+              "with object scales: the objects run under each rule a (0 = each label on the copy "
               "nearest to its expansion e, a > 0 = the better of the copies nearest to e and e^a), "
-              "each object keeping the flow with the lowest census cost against image 2; one "
-              "value = one run",
+              "sharing the F fit, the searches and the scores, each object keeping the flow with "
+              "the lowest census cost against image 2; one value is faster still",
               false, joinNumbers(d.object_scale_rules));
 }
 
