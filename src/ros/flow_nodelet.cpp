@@ -221,13 +221,15 @@ bool twoWayParam(std::string& value, const char* name, const char* yes, const ch
 }
 
 // A string parameter read with `parse` (which throws semantic_flow::Error on a bad value): a bad
-// value is reset to `fallback` with a warning, as twoWayParam does for two-valued ones.
+// value is reset to `fallback` with a warning, as twoWayParam does for two-valued ones. The
+// fallback is the parameter's default in cfg/SemanticFlow.cfg (configCb passes it), so the
+// defaults are written in one place.
 template <typename Parse>
-auto parsedParam(std::string& value, Parse parse, const char* fallback) {
+auto parsedParam(std::string& value, Parse parse, const std::string& fallback) {
   try {
     return parse(value);
   } catch (const Error& e) {
-    ROS_WARN("semantic_flow: %s; using %s", e.what(), fallback);
+    ROS_WARN("semantic_flow: %s; using %s", e.what(), fallback.c_str());
     value = fallback;
     return parse(value);
   }
@@ -549,6 +551,7 @@ void FlowNodelet::enqueue(const sensor_msgs::ImageConstPtr& image,
 
 void FlowNodelet::configCb(SemanticFlowConfig& c, uint32_t) {
   std::lock_guard<std::mutex> lock(job_mutex_);
+  const SemanticFlowConfig& defaults = SemanticFlowConfig::__getDefault__();
   PipelineOptions& o = options_;
   o.topk.k = c.top_k;
   o.topk.coarse_k = std::max(o.topk.coarse_k, c.top_k);
@@ -568,13 +571,15 @@ void FlowNodelet::configCb(SemanticFlowConfig& c, uint32_t) {
   o.object.cost.cost_per_score = static_cast<float>(c.cost_units_per_score);
   o.background.cost.cost_per_score = static_cast<float>(c.cost_units_per_score);
   o.object_planes = twoWayParam(c.object_fill, "object_fill", "planes", "epic");
-  o.object_row_envelope = parsedParam(c.object_rows, parseObjectRowEnvelope, "static");
+  o.object_row_envelope = parsedParam(c.object_rows, parseObjectRowEnvelope, defaults.object_rows);
   o.upsample_within_labels = twoWayParam(c.upsampling, "upsampling", "labels", "bilinear");
-  o.object.label_frame = parsedParam(c.object_labels, parseObjectLabelFrame, "both");
+  o.object.label_frame =
+      parsedParam(c.object_labels, parseObjectLabelFrame, defaults.object_labels);
   o.object.background_last_resort =
       twoWayParam(c.object_fallback, "object_fallback", "background", "matches");
   o.object.lr_tolerance_px = static_cast<float>(c.object_lr_tolerance_px);
-  o.object_scale_rules = parsedParam(c.object_scale_rules, parseObjectScaleRules, "0,0.5,2");
+  o.object_scale_rules =
+      parsedParam(c.object_scale_rules, parseObjectScaleRules, defaults.object_scale_rules);
   o.object.held_out_margin = c.held_out_margin;
   o.object.fundamental.inlier_threshold_px = c.ransac_threshold_px;
   o.background.fundamental.inlier_threshold_px = c.ransac_threshold_px;
@@ -587,14 +592,16 @@ void FlowNodelet::configCb(SemanticFlowConfig& c, uint32_t) {
   o.background.ground_plane_fit = c.ground_plane_fit;
   o.background.extrapolation_samples = c.extrapolation_samples;
   o.background.extrapolation_model =
-      parsedParam(c.extrapolation_model, parseExtrapolationModel, "proportional");
+      parsedParam(c.extrapolation_model, parseExtrapolationModel, defaults.extrapolation_model);
   o.background.extrapolation_both_sides =
       twoWayParam(c.extrapolation_sides, "extrapolation_sides", "both", "towards");
   o.background.extrapolation_stop_at_foreground =
       twoWayParam(c.extrapolation_foreground, "extrapolation_foreground", "stop", "skip");
   o.sift_at_input_resolution = c.sift_at_input_resolution;
-  o.background.label_frame = parsedParam(c.background_labels, parseLabelFrame, "auto");
-  o.background.geometry = parsedParam(c.background_geometry, parseBackgroundGeometry, "best");
+  o.background.label_frame =
+      parsedParam(c.background_labels, parseLabelFrame, defaults.background_labels);
+  o.background.geometry =
+      parsedParam(c.background_geometry, parseBackgroundGeometry, defaults.background_geometry);
   o.processing_scale = c.processing_scale;
   options_changed_ = true;
 }
