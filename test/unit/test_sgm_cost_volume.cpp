@@ -73,6 +73,20 @@ struct Scene {
       }
     return f;
   }
+  // Two unrelated textures, unwarped, and shrunk copies of them: for the tests that compare
+  // several scale rules' volumes with the volume each builds alone (no true match needed).
+  struct Unrelated {
+    Texture a, b;
+    FeatureMap fa, fb;
+  };
+  Unrelated unrelated(unsigned seed_a, unsigned seed_b) const {
+    Unrelated u{Texture(dim, seed_a), Texture(dim, seed_b), {}, {}};
+    u.fa = features(u.a, identity);
+    u.fb = features(u.b, identity);
+    return u;
+  }
+  FeatureMap shrunk(const Texture& tex, double scale) const { return shrunk(tex, identity, scale); }
+  static Eigen::Vector2d identity(const Eigen::Vector2d& p) { return p; }
   cv::Mat mask() const {
     cv::Mat m = cv::Mat::zeros(size, CV_8U);
     m(cv::Rect(45, 28, 70, 44)).setTo(255);
@@ -204,11 +218,10 @@ TEST(EpipolarCostVolume, AlternativeExponentAlsoReadsTheCopyNearestToEToThePower
 // copies of both images (expansion and contraction labels) and without any (one volume for all).
 TEST(EpipolarCostVolume, SeveralRulesGiveEachRulesOwnVolume) {
   const Scene sc;
-  const Texture a(sc.dim, 5), b(sc.dim, 6);
-  const auto same = [](const Eigen::Vector2d& p) { return p; };
-  const FeatureMap fa = sc.features(a, same), fb = sc.features(b, same);
-  const FeatureMap a1 = sc.shrunk(a, same, 1.15), b1 = sc.shrunk(b, same, 1.15);
-  const FeatureMap b2 = sc.shrunk(b, same, 1.32), b3 = sc.shrunk(b, same, 1.52);
+  const Scene::Unrelated u = sc.unrelated(5, 6);
+  const FeatureMap &fa = u.fa, &fb = u.fb;
+  const FeatureMap a1 = sc.shrunk(u.a, 1.15), b1 = sc.shrunk(u.b, 1.15);
+  const FeatureMap b2 = sc.shrunk(u.b, 1.32), b3 = sc.shrunk(u.b, 1.52);
   const std::vector<ScaledFeatures> la = {{1.15, &a1}};
   const std::vector<ScaledFeatures> lb = {{1.15, &b1}, {1.32, &b2}, {1.52, &b3}};
   const EpipolarSearch s = search(sc, -1.0, -12.f, 30.f);  // contraction and expansion labels
@@ -309,10 +322,9 @@ TEST(BidirectionalSgm, RulesShareOneBackwardSearchOverTheUnionOfTheirFootprints)
 // rule_masks: each rule's volume is the one of the same search restricted to its mask.
 TEST(EpipolarCostVolume, RuleMasksRestrictEachRuleToItsPixels) {
   const Scene sc;
-  const Texture a(sc.dim, 8), b(sc.dim, 9);
-  const auto same = [](const Eigen::Vector2d& p) { return p; };
-  const FeatureMap fa = sc.features(a, same), fb = sc.features(b, same);
-  const FeatureMap b1 = sc.shrunk(b, same, 1.15), b2 = sc.shrunk(b, same, 1.52);
+  const Scene::Unrelated u = sc.unrelated(8, 9);
+  const FeatureMap &fa = u.fa, &fb = u.fb;
+  const FeatureMap b1 = sc.shrunk(u.b, 1.15), b2 = sc.shrunk(u.b, 1.52);
   const std::vector<ScaledFeatures> lb = {{1.15, &b1}, {1.52, &b2}};
   const EpipolarSearch s = search(sc, -1.0, 0.f, 25.f);
   // Rule 0 on the left part of the search, rule 2 on a band across it.
