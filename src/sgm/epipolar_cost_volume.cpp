@@ -662,6 +662,15 @@ void aggregateScores(cv::Mat& slice, const cv::Mat& mask, int iterations, int wi
 
 namespace {
 
+// std::round for x >= 0 (half away from zero), inline: GCC calls libm's roundf for std::round,
+// ~1.4 % of a drive's frame from this loop alone, but turns nearbyint into one instruction.
+// nearbyint rounds a tie to even, so a tie it rounded down goes up; x - r is exact (the two are
+// within 0.5 of each other), so the result is std::round's for every x >= 0.
+inline float roundNonNegative(float x) {
+  const float r = std::nearbyint(x);
+  return x - r == 0.5f ? r + 1.f : r;
+}
+
 // Costs from one rule's aggregated score slices over the pixels of `mask` (roi-sized).
 CostVolume costsFromScores(const std::vector<cv::Mat>& slices, const EpipolarSearch& search,
                            const cv::Mat& mask, const EpipolarCostOptions& o) {
@@ -691,7 +700,7 @@ CostVolume costsFromScores(const std::vector<cv::Mat>& slices, const EpipolarSea
           const float s = rows[k][x];
           if (s != s) continue;  // out of view: keep the neutral cost
           c[k] = static_cast<int16_t>(
-              std::min(std::round(o.cost_per_score * (best[x] - s)), max_cost));
+              std::min(roundNonNegative(o.cost_per_score * (best[x] - s)), max_cost));
         }
       }
     }
