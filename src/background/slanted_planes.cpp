@@ -6,6 +6,7 @@
 #include <map>
 
 #include <Eigen/Dense>
+#include <Eigen/Sparse>
 #include <opencv2/imgproc.hpp>
 #include <opencv2/ximgproc/slic.hpp>
 
@@ -256,17 +257,7 @@ class PlaneModel {
     Superpixel& s = sp_[static_cast<size_t>(k)];
     Eigen::Matrix3d M = Eigen::Matrix3d::Zero();
     Eigen::Vector3d v = Eigen::Vector3d::Zero();
-    const double t = o_.data_huber_px;
-    for (const DataPixel& px : s.data_pixels) {
-      const float w0 = px.omega;
-      const double d = px.delta;
-      const Eigen::Vector3d a(px.ux, px.uy, 1.0);
-      const double r = d * (a.dot(s.plane) - w0);
-      const double irls = std::abs(r) <= t ? 1.0 : t / std::abs(r);
-      const double w = o_.lambda_data * px.weight * irls * d * d;
-      M += w * a * a.transpose();
-      v += w * w0 * a;
-    }
+    dataTerm(k, M, v);
     if (pairs) {
       for (int pi : neighbours_[static_cast<size_t>(k)]) {
         const Pair& p = pairs_[static_cast<size_t>(pi)];
@@ -307,7 +298,101 @@ class PlaneModel {
   }
 
   void updatePlanes() {
+    if (o_.joint_planes && solveJointly()) return;
     for (size_t k = 0; k < sp_.size(); ++k) solve(static_cast<int>(k), true);
+  }
+
+  // Superpixel k's data term (IRLS weights from its current plane): M theta = v.
+  void dataTerm(int k, Eigen::Matrix3d& M, Eigen::Vector3d& v) const {
+    const Superpixel& s = sp_[static_cast<size_t>(k)];
+    const double t = o_.data_huber_px;
+    for (const DataPixel& px : s.data_pixels) {
+      const Eigen::Vector3d a(px.ux, px.uy, 1.0);
+      const double d = px.delta;
+      const double r = d * (a.dot(s.plane) - px.omega);
+      const double irls = std::abs(r) <= t ? 1.0 : t / std::abs(r);
+      const double w = o_.lambda_data * px.weight * irls * d * d;
+      M += w * a * a.transpose();
+      v += w * px.omega * a;
+    }
+  }
+
+  // Pair p's coupling of its two planes: the pair term is theta_i^T A_i theta_i + theta_j^T A_j
+  // theta_j - 2 theta_i^T C theta_j (+ const), the same sums solve() adds for one side with the
+  // other side's plane fixed. Occlusion boundaries couple nothing.
+  void pairTerm(const Pair& p, Eigen::Matrix3d& Ai, Eigen::Matrix3d& Aj, Eigen::Matrix3d& C) const {
+    Ai.setZero();
+    Aj.setZero();
+    C.setZero();
+    if (p.type == BoundaryType::kOcclusion) return;
+    const Superpixel& si = sp_[static_cast<size_t>(p.i)];
+    const Superpixel& sj = sp_[static_cast<size_t>(p.j)];
+    if (p.type == BoundaryType::kCoplanar) {
+      const double scale =
+          o_.lambda_smooth / static_cast<double>(si.pixels.size() + sj.pixels.size());
+      for (const Superpixel* s : {&si, &sj}) {
+        const Eigen::Matrix3d to_i = recentre(s->centre, si.centre);
+        const Eigen::Matrix3d to_j = recentre(s->centre, sj.centre);
+        Ai += scale * to_i * s->moments * to_i.transpose();
+        Aj += scale * to_j * s->moments * to_j.transpose();
+        C += scale * to_i * s->moments * to_j.transpose();
+      }
+      return;
+    }
+    const double scale = o_.lambda_smooth / static_cast<double>(p.border.size());
+    for (int idx : p.border) {
+      const double d2 = static_cast<double>(dl(idx)) * dl(idx);
+      const Eigen::Vector3d ai = coords(p.i, idx), aj = coords(p.j, idx);
+      Ai += scale * d2 * ai * ai.transpose();
+      Aj += scale * d2 * aj * aj.transpose();
+      C += scale * d2 * ai * aj.transpose();
+    }
+  }
+
+  // The plane block as Yamaguchi et al. solve it: every plane at once, one sparse 3N x 3N system
+  // of the data terms (IRLS weights from the current planes) and the coplanar / hinge couplings,
+  // with solve()'s weak pull towards each current plane. Returns false (planes unchanged) when
+  // the factorisation fails; updatePlanes() then sweeps.
+  bool solveJointly() {
+    const int n = static_cast<int>(sp_.size());
+    if (n == 0) return true;
+    std::vector<Eigen::Matrix3d> diag(static_cast<size_t>(n), Eigen::Matrix3d::Zero());
+    std::vector<Eigen::Vector3d> rhs(static_cast<size_t>(n), Eigen::Vector3d::Zero());
+    for (int k = 0; k < n; ++k)
+      dataTerm(k, diag[static_cast<size_t>(k)], rhs[static_cast<size_t>(k)]);
+    std::vector<Eigen::Triplet<double>> entries;
+    entries.reserve(static_cast<size_t>(n) * 9 + pairs_.size() * 18);
+    Eigen::Matrix3d Ai, Aj, C;
+    for (const Pair& p : pairs_) {
+      pairTerm(p, Ai, Aj, C);
+      if (p.type == BoundaryType::kOcclusion) continue;
+      diag[static_cast<size_t>(p.i)] += Ai;
+      diag[static_cast<size_t>(p.j)] += Aj;
+      for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c) {
+          entries.emplace_back(3 * p.i + r, 3 * p.j + c, -C(r, c));
+          entries.emplace_back(3 * p.j + c, 3 * p.i + r, -C(r, c));
+        }
+    }
+    for (int k = 0; k < n; ++k) {
+      Eigen::Matrix3d& M = diag[static_cast<size_t>(k)];
+      const double eps = 1e-6 * std::max(M.trace(), 1e-9);
+      const Eigen::Vector3d reg(eps * 1e4, eps * 1e4, eps);
+      M.diagonal() += reg;
+      rhs[static_cast<size_t>(k)] += reg.cwiseProduct(sp_[static_cast<size_t>(k)].plane);
+      for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c) entries.emplace_back(3 * k + r, 3 * k + c, M(r, c));
+    }
+    Eigen::SparseMatrix<double> H(3 * n, 3 * n);
+    H.setFromTriplets(entries.begin(), entries.end());
+    Eigen::VectorXd b(3 * n);
+    for (int k = 0; k < n; ++k) b.segment<3>(3 * k) = rhs[static_cast<size_t>(k)];
+    Eigen::SimplicialLDLT<Eigen::SparseMatrix<double>> ldlt(H);
+    if (ldlt.info() != Eigen::Success) return false;
+    const Eigen::VectorXd theta = ldlt.solve(b);
+    if (ldlt.info() != Eigen::Success || !theta.allFinite()) return false;
+    for (int k = 0; k < n; ++k) sp_[static_cast<size_t>(k)].plane = theta.segment<3>(3 * k);
+    return true;
   }
 
   double pairResidual(const Pair& p, const std::vector<int>& pixels) const {

@@ -138,6 +138,10 @@ void addPipelineArguments(CliArgs& args) {
               std::to_string(d.mask_erosion_px))
       .option("superpixel-size", "PX", "slanted-plane superpixel size", false,
               std::to_string(d.background.planes.superpixel_size))
+      .option("plane-solve", "joint|sweeps",
+              "slanted planes: all planes in one sparse system (Yamaguchi et al.) or one "
+              "superpixel at a time, its neighbours fixed",
+              false, d.background.planes.joint_planes ? "joint" : "sweeps")
       .option("sgm-foreground-margin", "PX",
               "background matches within this many processing pixels of an instance mask are "
               "dropped before the extrapolation (0 = keep them)",
@@ -283,6 +287,7 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   o.background.cost.aggregation_window = o.aggregation.window;
   o.mask_erosion_px = args.getInt("mask-erosion");
   o.background.planes.superpixel_size = args.getInt("superpixel-size");
+  o.background.planes.joint_planes = twoWayChoice(args, "plane-solve", "joint", "sweeps");
   o.background.sgm_foreground_margin_px = args.getInt("sgm-foreground-margin");
   o.background.sgm_border_margin_px = args.getInt("sgm-border-margin");
   o.background.sgm_depth_edge_margin_px = args.getInt("sgm-depth-edge-margin");

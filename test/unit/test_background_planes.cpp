@@ -33,10 +33,12 @@ struct PiecewisePlanar {
   }
 };
 
-}  // namespace
-
-TEST(SlantedPlanes, HingeAndOcclusionOnAPiecewisePlanarMap) {
-  const PiecewisePlanar s;
+// The map above as the stage's input: an image whose grey level follows the regions, omega with
+// 0.5 px of matching noise, 3 % gross outliers and two texture-less holes, delta = 200 px.
+struct PlanarInput {
+  cv::Mat image, omega, delta, region;
+};
+PlanarInput planarInput(const PiecewisePlanar& s) {
   std::mt19937 rng(1);
   std::normal_distribution<double> noise(0, 1.0);
   cv::Mat image(s.size, CV_8U), omega(s.size, CV_32F), delta(s.size, CV_32F, cv::Scalar(200.f));
@@ -53,10 +55,21 @@ TEST(SlantedPlanes, HingeAndOcclusionOnAPiecewisePlanarMap) {
   // A texture-less hole without any omega inside A and one inside B: the planes fill them.
   omega(cv::Rect(20, 30, 30, 30)).setTo(std::nanf(""));
   omega(cv::Rect(95, 70, 25, 30)).setTo(std::nanf(""));
-  const cv::Mat region(s.size, CV_8U, cv::Scalar(255));
+  return {image, omega, delta, cv::Mat(s.size, CV_8U, cv::Scalar(255))};
+}
+
+}  // namespace
+
+// Both ways of solving the plane block (SlantedPlaneOptions::joint_planes).
+class SlantedPlaneSolve : public ::testing::TestWithParam<bool> {};
+
+TEST_P(SlantedPlaneSolve, HingeAndOcclusionOnAPiecewisePlanarMap) {
+  const PiecewisePlanar s;
+  const PlanarInput in = planarInput(s);
   sf::SlantedPlaneOptions o;
+  o.joint_planes = GetParam();
   const sf::SlantedPlaneResult r =
-      sf::fitSlantedPlanes(image, omega, cv::Mat(), delta, region, +1.0, o);
+      sf::fitSlantedPlanes(in.image, in.omega, cv::Mat(), in.delta, in.region, +1.0, o);
   ASSERT_EQ(r.omega.size(), s.size);
   EXPECT_GT(r.stats.superpixels, 30);
 
@@ -109,6 +122,37 @@ TEST(SlantedPlanes, HingeAndOcclusionOnAPiecewisePlanarMap) {
   EXPECT_GE(same_coplanar, 0.9 * same) << same_coplanar << "/" << same;
   EXPECT_GE(ab_hinge, 0.75 * ab) << ab_hinge << "/" << ab;
   EXPECT_GE(bc_occ, 0.9 * bc) << bc_occ << "/" << bc;
+}
+
+INSTANTIATE_TEST_SUITE_P(JointAndSweeps, SlantedPlaneSolve, ::testing::Bool());
+
+// The joint solve minimises the energy the per-superpixel sweeps do: with the superpixels and the
+// boundary types held fixed (no rounds), many sweeps and a few joint steps reach the same planes.
+TEST(SlantedPlanes, TheJointSolveReachesTheSweepsFixedPoint) {
+  const PiecewisePlanar s;
+  const PlanarInput in = planarInput(s);
+  sf::SlantedPlaneOptions o;
+  o.rounds = 0;
+  o.joint_planes = true;
+  o.plane_sweeps = 30;
+  const sf::SlantedPlaneResult joint =
+      sf::fitSlantedPlanes(in.image, in.omega, cv::Mat(), in.delta, in.region, +1.0, o);
+  o.joint_planes = false;
+  o.plane_sweeps = 3;
+  const sf::SlantedPlaneResult few =
+      sf::fitSlantedPlanes(in.image, in.omega, cv::Mat(), in.delta, in.region, +1.0, o);
+  o.plane_sweeps = 600;
+  const sf::SlantedPlaneResult many =
+      sf::fitSlantedPlanes(in.image, in.omega, cv::Mat(), in.delta, in.region, +1.0, o);
+  ASSERT_EQ(cv::countNonZero(joint.labels != many.labels), 0);
+  // delta * |omega difference| in px: the sweeps' fixed point is the joint one, and three
+  // sweeps are not there yet (else this would not tell the two apart).
+  const double to_many = 200.0 * cv::norm(joint.omega, many.omega, cv::NORM_INF);
+  const double to_few = 200.0 * cv::norm(joint.omega, few.omega, cv::NORM_INF);
+  std::cout << "joint against 600 sweeps " << to_many << " px, against 3 sweeps " << to_few
+            << " px\n";
+  EXPECT_LT(to_many, 0.01) << to_many;
+  EXPECT_GT(to_few, 10 * to_many) << to_few << " " << to_many;
 }
 
 TEST(SlantedPlanes, RejectsMismatchedInputs) {

@@ -15,15 +15,16 @@
 //   occlusion: lambda_occlusion, only allowed when the occluder is in front of the occluded
 //              plane (larger |omega|, i.e. closer) on at least 90 % of B_ij; otherwise
 //              lambda_occlusion + lambda_violation.
-// Blocks: (a) planes, a few Gauss-Seidel sweeps of each superpixel's 3x3 weighted least squares
-// (IRLS weights of the Huber data term, coupled to its neighbours' current planes through the
-// coplanar / hinge terms: texture-less or saturated superpixels without any omega get their
-// plane from their neighbours this way); (b) boundary types, each pair's cheapest type given the
-// planes; (c) assignments, each boundary pixel moves to the neighbouring superpixel of lowest
-// pixel energy (colour, position, data, boundary length); then means and centres are updated.
+// Blocks: (a) planes, a few sweeps of weighted least squares over all planes at once, one sparse
+// system as Yamaguchi et al. solve it (IRLS weights of the Huber data term; the coplanar / hinge
+// terms couple neighbouring planes, so texture-less or saturated superpixels without any omega
+// get their planes from their neighbours; SlantedPlaneOptions::joint_planes = false solves each
+// superpixel's 3x3 system with its neighbours' planes fixed instead); (b) boundary types, each
+// pair's cheapest type given the planes; (c) assignments, each boundary pixel moves to the
+// neighbouring superpixel of lowest pixel energy (colour, position, data, boundary length); then
+// means and centres are updated.
 //
-// Simplifications against Yamaguchi et al., stated: the planes are updated per superpixel
-// (Gauss-Seidel) instead of one joint sparse solve; the pixel-assignment step ignores how a
+// Simplifications against Yamaguchi et al., stated: the pixel-assignment step ignores how a
 // move changes the boundary-type terms (it uses the boundary length only) and does not enforce
 // superpixel connectivity; the omegas are the fixed input of the energy (the SGM + extrapolated
 // map; MotionSLIC's own data term is the matching cost of every label), so this stage smooths
@@ -49,7 +50,16 @@ struct SlantedPlaneOptions {
   // 7 / 10 / 15 rounds 19.58 / 19.25 / 19.17. A lower threshold makes the planes less pulled by
   // the SGM's and the extrapolation's outliers; more rounds let the assignment settle.
   int rounds = 10;
-  int plane_sweeps = 3;  // Gauss-Seidel sweeps of the plane block per round
+  int plane_sweeps = 3;  // sweeps of the plane block per round
+  // The plane block: every plane at once, one sparse 3N x 3N system per sweep (IRLS weights from
+  // the current planes), as Yamaguchi et al. solve it; false = one 3x3 solve per superpixel, its
+  // neighbours' planes fixed (Gauss-Seidel, before the twenty-fifth session). Both minimise the
+  // same energy. sf_run --scale 0.5, Fl-bg / Fl-fg occ, sweeps -> joint: validation seed 2002
+  // 24 pairs 10.93 / 14.95 -> 10.97 / 15.21, seed 3003 12 pairs 13.21 / 19.80 -> 13.23 / 19.58;
+  // test seed 4242 6 pairs 8.34 / 20.25 -> 8.23 / 19.66, 12 pairs 10.91 / 21.50 -> 10.84 / 21.31,
+  // the 1242x375 drive 4.52 / 16.62 -> 4.51 / 16.72; KITTI (no masks) Fl-all 12.08 -> 12.51 at
+  // half scale, 9.80 -> 9.68 at full resolution. The reference's method at no loss overall.
+  bool joint_planes = true;
   double data_huber_px = 1.0;
   // Weight of pixels whose omega was extrapolated rather than matched (w_p; matched: 1). 0.5
   // until the extrapolation sampled both sides of each pixel (thirteenth session); since then
