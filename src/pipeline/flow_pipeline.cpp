@@ -495,7 +495,7 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
             (options_.object_row_envelope == ObjectRowEnvelope::kBackgroundF && r.background_F);
         if (options_.object_planes && !r.kept_labels.empty() && r.lr_kept >= kMinPlanePixels) {
           run_planes[i][v] = slantedPlaneFlow(a.image, r.search, r.kept_labels, r.depth_sign,
-                                              options_.background.planes, r.delta, row_envelope);
+                                              options_.object_plane_options, r.delta, row_envelope);
         }
       }
     }
