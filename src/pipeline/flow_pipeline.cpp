@@ -424,6 +424,13 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
   object_opts.fundamental.inlier_threshold_px = std::max(
       object_opts.fundamental.inlier_threshold_px, options_.object_min_threshold_input_px * s);
   BackgroundFlowOptions background_opts = options_.background;
+  // The background's plane smoothness is given for the input resolution: at processing scale s,
+  // s^2 of it (px^2 of disparity). With the joint plane solve (twenty-fifth session; sf_run, Fl-bg
+  // occ, validation seed 2002 24 pairs / seed 3003 12 pairs, at --scale 0.5): 150 10.97 / 13.23,
+  // 75 10.70 / 12.86, 40 10.67 / 12.79, 20 10.63 / 12.85, 300 11.51 / 14.10; at --scale 1 on the
+  // 1242x375 drive 150 1.92, 75 2.07, 40 2.23. The objects' planes keep 150 at every scale (75
+  // and 300 at --scale 0.5: Fl-fg 15.21 / 20.70 and 15.62 / 22.06 against 15.21 / 19.58).
+  background_opts.planes.lambda_smooth *= s * s;
   if (options_.descriptor == Descriptor::kCensus) {
     // Census scores live in [-1, 1] (1 - 2 Hamming / n), not in the network's logit units:
     // a sharper softmax, and 256 cost units per score unit (8 per census bit of 63).
@@ -495,7 +502,7 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
             (options_.object_row_envelope == ObjectRowEnvelope::kBackgroundF && r.background_F);
         if (options_.object_planes && !r.kept_labels.empty() && r.lr_kept >= kMinPlanePixels) {
           run_planes[i][v] = slantedPlaneFlow(a.image, r.search, r.kept_labels, r.depth_sign,
-                                              options_.object_plane_options, r.delta, row_envelope);
+                                              options_.background.planes, r.delta, row_envelope);
         }
       }
     }

@@ -286,10 +286,8 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   o.background.cost.aggregation_iterations = o.aggregation.iterations;
   o.background.cost.aggregation_window = o.aggregation.window;
   o.mask_erosion_px = args.getInt("mask-erosion");
-  for (SlantedPlaneOptions* planes : {&o.background.planes, &o.object_plane_options}) {
-    planes->superpixel_size = args.getInt("superpixel-size");
-    planes->joint_planes = twoWayChoice(args, "plane-solve", "joint", "sweeps");
-  }
+  o.background.planes.superpixel_size = args.getInt("superpixel-size");
+  o.background.planes.joint_planes = twoWayChoice(args, "plane-solve", "joint", "sweeps");
   o.background.sgm_foreground_margin_px = args.getInt("sgm-foreground-margin");
   o.background.sgm_border_margin_px = args.getInt("sgm-border-margin");
   o.background.sgm_depth_edge_margin_px = args.getInt("sgm-depth-edge-margin");

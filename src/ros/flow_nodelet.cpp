@@ -584,10 +584,8 @@ void FlowNodelet::configCb(SemanticFlowConfig& c, uint32_t) {
   o.object.fundamental.inlier_threshold_px = c.ransac_threshold_px;
   o.background.fundamental.inlier_threshold_px = c.ransac_threshold_px;
   o.mask_erosion_px = c.mask_erosion_px;
-  for (SlantedPlaneOptions* planes : {&o.background.planes, &o.object_plane_options}) {
-    planes->superpixel_size = c.superpixel_size;
-    planes->joint_planes = twoWayParam(c.plane_solve, "plane_solve", "joint", "sweeps");
-  }
+  o.background.planes.superpixel_size = c.superpixel_size;
+  o.background.planes.joint_planes = twoWayParam(c.plane_solve, "plane_solve", "joint", "sweeps");
   o.background.sgm_foreground_margin_px = c.sgm_foreground_margin_px;
   o.background.sgm_border_margin_px = c.sgm_border_margin_px;
   o.background.sgm_depth_edge_margin_px = c.sgm_depth_edge_margin_px;

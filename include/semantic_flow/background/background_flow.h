@@ -69,18 +69,6 @@ enum class ExtrapolationModel { kProportional, kAffine };
 ExtrapolationModel parseExtrapolationModel(const std::string& name);  // "proportional" / "affine"
 const char* toString(ExtrapolationModel m);
 
-// The background's slanted-plane options: SlantedPlaneOptions' with lambda_smooth 40 instead of
-// 150. Chosen with the joint plane solve (twenty-fifth session; sf_run --scale 0.5, Fl-bg occ,
-// validation seed 2002 24 pairs / seed 3003 12 pairs): 150 10.97 / 13.23, 75 10.70 / 12.86, 40
-// 10.67 / 12.79, 20 10.63 / 12.85, 300 11.51 / 14.10. The solve couples every plane at once, so
-// less of each pair's weight is needed. The objects' planes lost at 75 (Fl-fg 15.21 / 19.58 ->
-// 15.21 / 20.70) and keep 150.
-inline SlantedPlaneOptions backgroundPlaneOptions() {
-  SlantedPlaneOptions o;
-  o.lambda_smooth = 40.0;
-  return o;
-}
-
 struct BackgroundFlowOptions {
   // ---- 1. matching and F
   FundamentalOptions fundamental;  // RANSAC 8-point (threshold, iterations, degeneracy tests)
@@ -212,7 +200,8 @@ struct BackgroundFlowOptions {
   bool extrapolation_both_sides = true;          // ExtrapolationOptions::both_sides
   bool extrapolation_stop_at_foreground = true;  // ExtrapolationOptions::stop_at_foreground
   // ---- 5. slanted planes
-  SlantedPlaneOptions planes = backgroundPlaneOptions();
+  // FlowPipeline scales planes.lambda_smooth by the square of its processing scale (see there).
+  SlantedPlaneOptions planes;
   // ---- 6. the ground as the farthest surface below the horizon (not in the paper)
   // A ray below the horizon meets the ground unless something stands in front of it, so no
   // static point it sees is farther than the ground along it: |omega| >= the ground's |omega|.

@@ -72,8 +72,8 @@ struct SlantedPlaneOptions {
   double lambda_position = 1.0;
   double lambda_boundary = 0.5;
   // Pair terms, in px^2 of disparity, multiplied by lambda_smooth (~ a superpixel's pixel count
-  // times the data weight, so one pair weighs like one superpixel's data). The objects' planes
-  // keep 150; the background's take 40 (BackgroundFlowOptions::planes).
+  // times the data weight, so one pair weighs like one superpixel's data). FlowPipeline gives
+  // the background's planes 150 s^2 at processing scale s; the objects' keep 150.
   double lambda_smooth = 150.0;
   double lambda_hinge = 1.0;
   double lambda_occlusion = 6.0;

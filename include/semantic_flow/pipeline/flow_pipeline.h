@@ -74,12 +74,10 @@ struct PipelineOptions {
   // alternative_level_exponent, which the pipeline does not read.
   std::vector<double> object_scale_rules = {0.0, 0.5, 2.0};
   // Objects whose labels are delta-scaled (sgm/object_flow.h) go through the background's
-  // slanted-plane stage over their mask (slantedPlaneFlow, with object_plane_options) instead of
-  // the EpicFlow fill of their holes: a rigid object is piecewise planar too.
+  // slanted-plane stage over their mask (slantedPlaneFlow, with background.planes' options, its
+  // smoothness unscaled: see FlowPipeline::run) instead of the EpicFlow fill of their holes: a
+  // rigid object is piecewise planar too.
   bool object_planes = true;
-  // The objects' plane options: SlantedPlaneOptions' defaults (the background's smoothness is
-  // lower, background_flow.h). --superpixel-size and --plane-solve set both.
-  SlantedPlaneOptions object_plane_options;
   // ... and each row of an object's planes is raised to its envelope (interpolation/
   // row_envelope.h: a vehicle's horizontal sections are convex, so a window that mirrors the
   // far street, a valley in its vz-ratios, is bridged by the body on either side). By default
