@@ -252,49 +252,40 @@ class PlaneModel {
   }
 
   // One weighted least-squares update of superpixel k's plane: IRLS data term (weights from the
-  // current plane) and, with `pairs`, the coplanar / hinge couplings to its neighbours.
+  // current plane) and, with `pairs`, the coplanar / hinge couplings to its neighbours, their
+  // planes fixed.
   void solve(int k, bool pairs) {
     Superpixel& s = sp_[static_cast<size_t>(k)];
     Eigen::Matrix3d M = Eigen::Matrix3d::Zero();
     Eigen::Vector3d v = Eigen::Vector3d::Zero();
     dataTerm(k, M, v);
     if (pairs) {
+      Eigen::Matrix3d Ai, Aj, C;
       for (int pi : neighbours_[static_cast<size_t>(k)]) {
         const Pair& p = pairs_[static_cast<size_t>(pi)];
         if (p.type == BoundaryType::kOcclusion) continue;
-        const int other = p.i == k ? p.j : p.i;
-        auto add = [&](int idx, double scale) {
-          const double d = dl(idx);
-          const Eigen::Vector3d a = coords(k, idx);
-          M += scale * d * d * a * a.transpose();
-          v += scale * d * d * eval(other, idx) * a;
-        };
-        if (p.type == BoundaryType::kCoplanar) {
-          // The sum of add() over both superpixels' pixels, from their moments.
-          const Superpixel& so = sp_[static_cast<size_t>(other)];
-          const double scale =
-              o_.lambda_smooth / static_cast<double>(s.pixels.size() + so.pixels.size());
-          for (const Superpixel* sj : {static_cast<const Superpixel*>(&s), &so}) {
-            const Eigen::Matrix3d to_k = recentre(sj->centre, s.centre);
-            const Eigen::Matrix3d to_other = recentre(sj->centre, so.centre);
-            const Eigen::Matrix3d g = to_k * sj->moments;
-            M += scale * g * to_k.transpose();
-            v += scale * g * (to_other.transpose() * so.plane);
-          }
+        pairTerm(p, Ai, Aj, C);
+        if (p.i == k) {
+          M += Ai;
+          v += C * sp_[static_cast<size_t>(p.j)].plane;
         } else {
-          const double scale = o_.lambda_smooth / static_cast<double>(p.border.size());
-          for (int idx : p.border) add(idx, scale);
+          M += Aj;
+          v += C.transpose() * sp_[static_cast<size_t>(p.i)].plane;
         }
       }
     }
-    // A weak pull towards the current plane keeps under-determined systems (a row of pixels,
-    // no data and only occlusion neighbours) well posed.
+    addPull(M, v, s.plane);
+    const Eigen::Vector3d next = M.ldlt().solve(v);
+    if (next.allFinite()) s.plane = next;
+  }
+
+  // A weak pull towards the current plane keeps under-determined systems (a row of pixels, no
+  // data and only occlusion neighbours) well posed.
+  static void addPull(Eigen::Matrix3d& M, Eigen::Vector3d& v, const Eigen::Vector3d& plane) {
     const double eps = 1e-6 * std::max(M.trace(), 1e-9);
     const Eigen::Vector3d reg(eps * 1e4, eps * 1e4, eps);
     M.diagonal() += reg;
-    v += reg.cwiseProduct(s.plane);
-    const Eigen::Vector3d next = M.ldlt().solve(v);
-    if (next.allFinite()) s.plane = next;
+    v += reg.cwiseProduct(plane);
   }
 
   void updatePlanes() {
@@ -318,8 +309,9 @@ class PlaneModel {
   }
 
   // Pair p's coupling of its two planes: the pair term is theta_i^T A_i theta_i + theta_j^T A_j
-  // theta_j - 2 theta_i^T C theta_j (+ const), the same sums solve() adds for one side with the
-  // other side's plane fixed. Occlusion boundaries couple nothing.
+  // theta_j - 2 theta_i^T C theta_j (+ const). A coplanar pair sums over both superpixels'
+  // pixels, from their moments; a hinge over the shared boundary. Occlusion boundaries couple
+  // nothing.
   void pairTerm(const Pair& p, Eigen::Matrix3d& Ai, Eigen::Matrix3d& Aj, Eigen::Matrix3d& C) const {
     Ai.setZero();
     Aj.setZero();
@@ -351,8 +343,8 @@ class PlaneModel {
 
   // The plane block as Yamaguchi et al. solve it: every plane at once, one sparse 3N x 3N system
   // of the data terms (IRLS weights from the current planes) and the coplanar / hinge couplings,
-  // with solve()'s weak pull towards each current plane. Returns false (planes unchanged) when
-  // the factorisation fails; updatePlanes() then sweeps.
+  // with the weak pull towards each current plane that solve() adds too. Returns false (planes
+  // unchanged) when the factorisation fails; updatePlanes() then sweeps.
   bool solveJointly() {
     const int n = static_cast<int>(sp_.size());
     if (n == 0) return true;
@@ -364,8 +356,8 @@ class PlaneModel {
     entries.reserve(static_cast<size_t>(n) * 9 + pairs_.size() * 18);
     Eigen::Matrix3d Ai, Aj, C;
     for (const Pair& p : pairs_) {
-      pairTerm(p, Ai, Aj, C);
       if (p.type == BoundaryType::kOcclusion) continue;
+      pairTerm(p, Ai, Aj, C);
       diag[static_cast<size_t>(p.i)] += Ai;
       diag[static_cast<size_t>(p.j)] += Aj;
       for (int r = 0; r < 3; ++r)
@@ -376,10 +368,7 @@ class PlaneModel {
     }
     for (int k = 0; k < n; ++k) {
       Eigen::Matrix3d& M = diag[static_cast<size_t>(k)];
-      const double eps = 1e-6 * std::max(M.trace(), 1e-9);
-      const Eigen::Vector3d reg(eps * 1e4, eps * 1e4, eps);
-      M.diagonal() += reg;
-      rhs[static_cast<size_t>(k)] += reg.cwiseProduct(sp_[static_cast<size_t>(k)].plane);
+      addPull(M, rhs[static_cast<size_t>(k)], sp_[static_cast<size_t>(k)].plane);
       for (int r = 0; r < 3; ++r)
         for (int c = 0; c < 3; ++c) entries.emplace_back(3 * k + r, 3 * k + c, M(r, c));
     }
