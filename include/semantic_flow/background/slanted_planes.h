@@ -24,12 +24,15 @@
 // neighbouring superpixel of lowest pixel energy (colour, position, data, boundary length); then
 // means and centres are updated.
 //
-// Simplifications against Yamaguchi et al., stated: the pixel-assignment step ignores how a
-// move changes the boundary-type terms (it uses the boundary length only) and does not enforce
-// superpixel connectivity; the omegas are the fixed input of the energy (the SGM + extrapolated
-// map; MotionSLIC's own data term is the matching cost of every label), so this stage smooths
-// and fills the semi-dense estimate rather than re-matching. Superpixels start from OpenCV's
-// SLIC (ximgproc) on the Lab image.
+// Against Yamaguchi et al., stated: the pixel-assignment step ignores how a move changes the
+// boundary-type terms (it uses the boundary length only, as their SPS-Stereo code, the paper's
+// [Yamaguchi14], does) and does not keep superpixels connected. SPS-Stereo refuses a move that
+// would cut a superpixel (a local test on the 8-neighbour ring); that test, with the region's
+// pieces of one SLIC region numbered apart, lost 0.02-0.24 points of Fl-bg on all five
+// evaluation sets (README, twenty-sixth session), so it is not used. The omegas are the fixed
+// input of the energy (the SGM + extrapolated map, as SPS-Stereo takes its SGM disparities), so
+// this stage smooths and fills the semi-dense estimate rather than re-matching. Superpixels
+// start from OpenCV's SLIC (ximgproc) on the Lab image.
 #include <vector>
 
 #include <Eigen/Core>
