@@ -28,7 +28,7 @@
 // boundary-type terms (it uses the boundary length only, as their SPS-Stereo code, the paper's
 // [Yamaguchi14], does) and does not keep superpixels connected. SPS-Stereo refuses a move that
 // would cut a superpixel (a local test on the 8-neighbour ring); that test, with the region's
-// pieces of one SLIC region numbered apart, lost 0.02-0.24 points of Fl-bg on all five
+// pieces of one SLIC region numbered apart, lost 0.03-0.24 points of Fl-bg on all five
 // evaluation sets (README, twenty-sixth session), so it is not used. The omegas are the fixed
 // input of the energy (the SGM + extrapolated map, as SPS-Stereo takes its SGM disparities), so
 // this stage smooths and fills the semi-dense estimate rather than re-matching. Superpixels
