@@ -236,6 +236,11 @@ void chooseObjectRules(const cv::Mat& image1, const cv::Mat& image2,
 
 }  // namespace
 
+int objectSgmPaths(const PipelineOptions& options) {
+  if (options.object_sgm_paths != 0) return options.object_sgm_paths;
+  return options.processing_scale < 1.0 ? 4 : 8;
+}
+
 struct FlowPipeline::Frame {
   cv::Size input_size;
   cv::Mat image;            // BGR at the processing scale
@@ -277,6 +282,10 @@ void FlowPipeline::setOptions(const PipelineOptions& options) {
   }
   for (double a : options.object_scale_rules) {
     if (!(a >= 0.0 && a <= 4.0)) throw Error("FlowPipeline: object_scale_rules must be in [0, 4]");
+  }
+  if (options.object_sgm_paths != 0 && options.object_sgm_paths != 4 &&
+      options.object_sgm_paths != 8) {
+    throw Error("FlowPipeline: object_sgm_paths must be 0 (by the scale), 4 or 8");
   }
   const bool reload = options.descriptor == Descriptor::kNetwork &&
                       (!extractor_ || options.model_path != options_.model_path ||
@@ -421,6 +430,7 @@ PipelineResult FlowPipeline::run(const Frame& a, const Frame& b, double feature_
   auto t0 = Clock::now();
   AggregationOptions agg = options_.aggregation;
   ObjectFlowOptions object_opts = options_.object;
+  object_opts.sgm.paths = objectSgmPaths(options_);
   object_opts.fundamental.inlier_threshold_px = std::max(
       object_opts.fundamental.inlier_threshold_px, options_.object_min_threshold_input_px * s);
   BackgroundFlowOptions background_opts = options_.background;

@@ -215,10 +215,10 @@ void addPipelineArguments(CliArgs& args) {
               "the background F all the same (background), or the network matches (matches: "
               "the paper)",
               false, d.object.background_last_resort ? "background" : "matches")
-      .option("object-paths", "4|8",
-              "objects' SGM directions: the paper's 4 (left, right, up, down) or 8 with the "
-              "diagonals",
-              false, std::to_string(d.object.sgm.paths))
+      .option("object-paths", "auto|4|8",
+              "objects' SGM directions: the paper's 4 (left, right, up, down), 8 with the "
+              "diagonals, or auto: 4 below --scale 1, 8 at it",
+              false, d.object_sgm_paths == 0 ? "auto" : std::to_string(d.object_sgm_paths))
       .option("object-lr-tolerance", "PX",
               "objects' left-right check: the round trip may miss the pixel by this many "
               "processing-image pixels",
@@ -320,9 +320,14 @@ PipelineOptions pipelineOptionsFromArguments(const CliArgs& args) {
   o.object.label_frame = parseObjectLabelFrame(args.get("object-labels"));
   o.object.disparity_margin_px = static_cast<float>(args.getDouble("disparity-margin"));
   o.object.background_last_resort = twoWayChoice(args, "object-fallback", "background", "matches");
-  o.object.sgm.paths = args.getInt("object-paths");
-  if (o.object.sgm.paths != 4 && o.object.sgm.paths != 8)
-    throw Error("--object-paths must be 4 or 8");
+  const std::string paths = args.get("object-paths");
+  if (paths == "auto") {
+    o.object_sgm_paths = 0;
+  } else if (paths == "4" || paths == "8") {
+    o.object_sgm_paths = std::stoi(paths);
+  } else {
+    throw Error("--object-paths must be auto, 4 or 8 (got '" + paths + "')");
+  }
   o.object.lr_tolerance_px = static_cast<float>(args.getDouble("object-lr-tolerance"));
   if (!(o.object.lr_tolerance_px > 0)) throw Error("--object-lr-tolerance must be > 0");
   o.object.held_out_margin = args.getDouble("held-out-margin");

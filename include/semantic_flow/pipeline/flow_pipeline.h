@@ -61,6 +61,14 @@ struct PipelineOptions {
   // Masks: > 0 erodes, < 0 dilates every instance by that many pixels before use.
   int mask_erosion_px = 0;
   ObjectFlowOptions object;
+  // The objects' SGM directions, replacing object.sgm.paths: 4 (the paper's, as the background)
+  // or 8 (with the diagonals); 0 = by the processing scale, 4 below full resolution and 8 at it,
+  // the better of the two at each scale measured (sf_run, Fl-fg occ, 4 against 8 paths; at
+  // --scale 0.5: validation seed 2002 24 pairs 14.17 / 15.21, seed 3003 12 pairs 18.80 / 19.58,
+  // then the test sets seed 4242 12 pairs 20.15 / 21.30 and the 1242x375 drive 15.93 / 16.73;
+  // at --scale 1: seed 2002 14.41 / 12.86, the drive 18.65 / 17.51). Fl-bg moves by 0.01 at
+  // most, and the paths cost little time (the objects' time is in their cost volumes).
+  int object_sgm_paths = 0;
   // Scale-adaptive costs for the objects (buildEpipolarCostVolume; not in the paper): features
   // of both frames are also computed on copies shrunk by these factors when the pair has
   // instances. Empty = the plain costs.
@@ -155,6 +163,9 @@ struct FramePair {
   // and a translation (none: no F).
   std::optional<RigidMotion> ego_prior;
 };
+
+// The objects' SGM directions that `options` give (PipelineOptions::object_sgm_paths).
+int objectSgmPaths(const PipelineOptions& options);
 
 class FlowPipeline {
  public:

@@ -33,17 +33,7 @@ ObjectLabelFrame parseObjectLabelFrame(const std::string& s);  // delta|walls|bo
 struct ObjectFlowOptions {
   FundamentalOptions fundamental;  // RANSAC 8-point (inlier threshold, iterations, ...)
   EpipolarCostOptions cost;        // aggregation 5x5 x 4, cost units
-  // P1 = 32, P2 = 256 and the paper's 4 directions, as the background. 8 paths (the default
-  // before the twenty-seventh session) let a close object's wrong disparities spread along the
-  // diagonals as well: sf_run --scale 0.5, Fl-fg occ, 4 against 8 paths: validation seed 2002
-  // 24 pairs 14.17 / 15.21, seed 3003 12 pairs 18.80 / 19.58; then once on the test sets, seed
-  // 4242 12 pairs 20.15 / 21.30, the 1242x375 drive 15.93 / 16.73; Fl-bg within 0.01 and the
-  // objects stage no slower (its time is in the cost volumes, not the paths).
-  SgmParams sgm = [] {
-    SgmParams p;
-    p.paths = 4;
-    return p;
-  }();
+  SgmParams sgm;                   // P1 = 32, P2 = 256, paths
   // Disparity range: the disparity_percentile..(1 - disparity_percentile) quantiles of the
   // inlier matches' disparities, widened by disparity_margin_px on each side; at most
   // max_labels labels (coarser steps beyond). With delta-scaled labels (below) the margin is in
