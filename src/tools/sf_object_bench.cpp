@@ -462,15 +462,18 @@ class Oracle {
           }
         return c;
       };
+      // The SGM the pipeline runs on objects at this scale (its paths follow the scale).
+      sf::SgmParams sgm = o_.object.sgm;
+      sgm.paths = sf::objectSgmPaths(o_);
       const FlCount plain =
           fl(sf::semiGlobalMatching(sf::buildEpipolarCostVolume(f1, f2, search, o_.object.cost),
-                                    search.mask, o_.object.sgm)
+                                    search.mask, sgm)
                  .subpixel);
       FlCount adaptive = plain;
       if (!levels1.empty()) {
         adaptive = fl(sf::semiGlobalMatching(sf::buildEpipolarCostVolume(
                                                  f1, f2, search, o_.object.cost, levels1, levels2),
-                                             search.mask, o_.object.sgm)
+                                             search.mask, sgm)
                           .subpixel);
       }
       OracleCounts& g = truth.parked ? parked : moving;
